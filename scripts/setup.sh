@@ -9,15 +9,17 @@ need=()
 for lib in libusb-1.0.so.0 libgomp.so.1; do
   ldconfig -p 2>/dev/null | grep -q "$lib" || need+=("$lib")
 done
+# The report's browser test renders report.html in Debian's headless chromium.
+command -v chromium >/dev/null || need+=("chromium")
 if [ ${#need[@]} -gt 0 ]; then
-  pkgs="libusb-1.0-0 libgomp1"
+  pkgs="libusb-1.0-0 libgomp1 chromium"
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "setup: installing Debian packages: $pkgs" >&2
     (apt-get update -qq || true) && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $pkgs >/dev/null
   elif command -v sudo >/dev/null && command -v apt-get >/dev/null; then
     sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $pkgs
   else
-    echo "setup: open3d needs ${need[*]}; install the Debian packages '$pkgs' (apt-get install $pkgs) and run again" >&2
+    echo "setup: missing ${need[*]} (open3d needs the libraries, the report test needs chromium); install the Debian packages '$pkgs' (apt-get install $pkgs) and run again" >&2
     exit 1
   fi
 fi

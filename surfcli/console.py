@@ -21,8 +21,48 @@ err = Console(stderr=True, highlight=False)
 """Console on stderr for progress, warnings and the human summary."""
 
 
+_nested_depth = 0
+"""> 0 while a command runs as a step of ``surfcli scan``: its lines and tables are not shown."""
+_job_bar: Progress | None = None
+"""The one progress display of a whole job; a step's own bars become rows of it."""
+
+
 def _quiet() -> bool:
-    return os.environ.get("SURFCLI_QUIET", "") not in ("", "0")
+    return _nested_depth > 0 or os.environ.get("SURFCLI_QUIET", "") not in ("", "0")
+
+
+@contextmanager
+def nested() -> Iterator[None]:
+    """Run a command as a step of a job: its info lines and tables are suppressed (warnings
+    and errors still show) and its progress bars join the job's display."""
+    global _nested_depth
+    _nested_depth += 1
+    try:
+        yield
+    finally:
+        _nested_depth -= 1
+
+
+def _progress_disabled() -> bool:
+    return (os.environ.get("SURFCLI_QUIET", "") not in ("", "0")
+            or not err.is_terminal and os.environ.get("SURFCLI_PROGRESS") != "1")
+
+
+@contextmanager
+def job_progress(description: str, total: int | None) -> Iterator["_Task"]:
+    """The single progress display of a job (``surfcli scan``): one row for the job, and one
+    row for each bar a step opens with ``progress`` while it runs."""
+    global _job_bar
+    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), TimeRemainingColumn(), console=err,
+                   disable=_progress_disabled(), transient=False)
+    with bar:
+        task_id = bar.add_task(description, total=total)
+        _job_bar = bar
+        try:
+            yield _Task(bar, task_id)
+        finally:
+            _job_bar = None
 
 
 def info(message: str) -> None:
@@ -77,8 +117,19 @@ def table(title: str, rows: Iterable[tuple[str, Any]]) -> None:
 
 @contextmanager
 def progress(description: str, total: int | None) -> Iterator["_Task"]:
-    """A progress bar on stderr; ``with progress("capture", n) as p: p.advance()``."""
-    disable = _quiet() or not err.is_terminal and os.environ.get("SURFCLI_PROGRESS") != "1"
+    """A progress bar on stderr; ``with progress("capture", n) as p: p.advance()``.
+
+    Inside a job (``job_progress``) the bar is a row of the job's display, removed when done.
+    """
+    if _job_bar is not None:
+        job_bar = _job_bar
+        task_id = job_bar.add_task(f"  {description}", total=total)
+        try:
+            yield _Task(job_bar, task_id)
+        finally:
+            job_bar.remove_task(task_id)
+        return
+    disable = _quiet() or _progress_disabled()
     bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                    TimeElapsedColumn(), TimeRemainingColumn(), console=err, disable=disable,
                    transient=False)

@@ -48,9 +48,3 @@ class SafetyError(SurfcliError):
     """Refused for safety, or the hardware is missing (exit code 3)."""
 
     exit_code = 3
-
-
-class NotBuiltError(SurfcliError):
-    """A subcommand that is planned but not implemented yet (exit code 2)."""
-
-    exit_code = 2

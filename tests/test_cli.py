@@ -23,14 +23,6 @@ def test_help_lists_the_design_commands_without_importing_open3d():
         assert f"  {c} " in out.stdout
 
 
-@pytest.mark.parametrize("name", ["scan", "report"])
-def test_commands_not_built_say_so_and_exit_2(cli, tmp_path, name):
-    r = cli(name, tmp_path / "run")
-    assert r.code == 2
-    assert "not implemented yet" in r.err and "Traceback" not in r.err
-    assert not (tmp_path / "run").exists()
-
-
 def test_unknown_command_is_a_usage_error(cli):
     r = cli("frobnicate")
     assert r.code == 2 and "No such command" in r.err
@@ -50,7 +42,7 @@ def test_unknown_command_is_a_usage_error(cli):
     (["--scene", "{scene}", "--trajectory", "{scene}/scene.json"], "expected schema"),
     (["--scene", "{scene}", "--pose", "0,0,0.3", "--name", "../x"], "invalid capture name"),
     (["--rig", "replay", "--pose", "0,0,0.3"], "needs --from"),
-    (["--rig", "hardware", "--pose", "0,0,0.3"], "not built yet"),
+    (["--rig", "hardware", "--pose", "0,0,0.3"], "needs --rig-file"),
     (["--scene", "{scene}", "--pose", "0,0,0.3", "--robot", "ur9"],
      "valid robots: ur10e, ur3e, ur5e"),
     (["--scene", "{scene}", "--pose", "0,0,0.3", "--sensor", "kinect"], "valid"),

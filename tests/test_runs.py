@@ -247,3 +247,16 @@ def test_foreign_directory_is_not_taken_over(tmp_path):
     assert (tmp_path / "thesis.docx").read_text() == "precious"
     with pytest.raises(InputError, match="invalid capture name"):
         RunDir(tmp_path / "r").capture_dir("../escape")
+
+
+def test_atomic_writes_get_the_umask_mode_not_mkstemps_0600(tmp_path):
+    import os
+
+    from surfcli.runs.atomic import write_text
+
+    old = os.umask(0o022)
+    try:
+        write_text(tmp_path / "a.txt", "x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644

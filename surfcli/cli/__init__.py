@@ -28,8 +28,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "optimize": ("surfcli.cli.optimize", "optimize", "Optimise the sweep height profile with CEM (RUS §III-G)."),
     "usplan": ("surfcli.cli.usplan", "usplan", "Plan the ultrasound probe trajectory (RUS §III-H)."),
     "nbv": ("surfcli.cli.nbv", "nbv", "Record a wound by next-best-view planning (Filko et al.)."),
-    "scan": ("surfcli.cli.planned", "scan", "Run the whole job (rus or wound) for the bedside."),
-    "report": ("surfcli.cli.planned", "report", "Write report.html for a run directory."),
+    "scan": ("surfcli.cli.scan", "scan", "Run the whole job (rus or wound) for the bedside."),
+    "report": ("surfcli.cli.report", "report", "Write report.html for a run directory."),
 }
 
 
@@ -76,12 +76,11 @@ def main(argv: list[str] | None = None) -> None:
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)
-    except click.exceptions.Abort:
-        _error("aborted")
-        sys.exit(130)
-    except KeyboardInterrupt:
-        _error("interrupted; the run directory keeps every file completed before the signal")
-        sys.exit(130)
+    except click.exceptions.Abort as exc:  # click's wrapping of Ctrl-C (or of SIGTERM)
+        _interrupted(exc.__context__ if isinstance(exc.__context__, KeyboardInterrupt)
+                     else None)
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM where a command turns it into this
+        _interrupted(exc)
     except BrokenPipeError:
         sys.exit(0)
     except Exception as exc:  # noqa: BLE001 - a bug: one line, traceback on request
@@ -91,6 +90,12 @@ def main(argv: list[str] | None = None) -> None:
                "SURFCLI_DEBUG=1 for the traceback and report it)")
         sys.exit(1)
     sys.exit(0)
+
+
+def _interrupted(exc: KeyboardInterrupt | None) -> None:
+    _error(str(exc) if exc is not None and str(exc) else
+           "interrupted; the run directory keeps every file completed before the signal")
+    sys.exit(getattr(exc, "exit_code", 130))
 
 
 def _error(message: str) -> None:

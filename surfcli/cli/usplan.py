@@ -67,9 +67,18 @@ def subject_cluster(cloud):
 @click.option("--scene", "scene_dir", type=click.Path(file_okay=False), default=None,
               help="Simulation scene: collision with it and evaluation against its ground truth.")
 @click.option("--no-figure", is_flag=True, help="Do not draw usplan/usplan.png.")
+@click.option("--rig", "rig_name", type=click.Choice(["sim", "hardware"]), default="sim",
+              show_default=True,
+              help="hardware: plan for the arm of --rig-file (the reconstruction is in its "
+                   "base frame), check the probe program against its envelope, and with "
+                   "--execute run it under force control (docs/hardware.md).")
+@click.option("--rig-file", type=click.Path(dir_okay=False), default=None,
+              help="hardware: rig file with 'hardware' and 'envelope' blocks.")
+@click.option("--execute", is_flag=True,
+              help="hardware: send the probe program (without it: a dry run, nothing is sent).")
 @json_option
 def usplan(run_dir, side, points, step_mm, input_path, robot, force_n, allow_partial,
-           scene_dir, no_figure, as_json) -> None:
+           scene_dir, no_figure, rig_name, rig_file, execute, as_json) -> None:
     """Plan the ultrasound probe trajectory over the femoral vessels of one leg.
 
     Writes RUN_DIR/usplan/: roi.ply, trajectory.json (surfcli/usplan@1), program.script
@@ -79,6 +88,8 @@ def usplan(run_dir, side, points, step_mm, input_path, robot, force_n, allow_par
     Examples:
       surfcli usplan runs/a --side left
       surfcli usplan runs/a --side right --robot ur5e --scene scenes/leg --json
+      surfcli usplan runs/b --rig hardware --rig-file rig.json            # dry run
+      surfcli usplan runs/b --rig hardware --rig-file rig.json --execute
     """
     import numpy as np
 
@@ -92,6 +103,16 @@ def usplan(run_dir, side, points, step_mm, input_path, robot, force_n, allow_par
     from surfcli.rus.usplan import UsplanConfig, plan_probe_trajectory
     from surfcli.rus.urscript import urscript_program
 
+    hw_rig = None
+    if rig_name == "hardware":
+        from surfcli.rig.hardware import load_hardware_rig_file
+
+        hw_rig = load_hardware_rig_file(rig_file)
+        robot = hw_rig.robot
+    elif execute or rig_file:
+        from surfcli.errors import InputError
+
+        raise InputError("--rig-file and --execute go with --rig hardware")
     config = UsplanConfig(side=side, points=points, step_m=step_mm / 1000.0, robot=robot,
                           force_n=force_n, allow_partial=allow_partial).check()
     run = RunDir(run_dir)
@@ -102,6 +123,9 @@ def usplan(run_dir, side, points, step_mm, input_path, robot, force_n, allow_par
     # the cloud is in its capture's base frame; a free-mount capture's base is the scene
     # frame, so the robot stands at its default place (surfcli.robot.rigfile)
     base_T_scene = default_base_T_scene(robot)
+    base_T_cloud = base_T_scene
+    if hw_rig is not None:  # a hardware capture's cloud is in the robot's base frame
+        base_T_scene, base_T_cloud = hw_rig.base_T_scene, np.eye(4)
     collider, scene = None, None
     if scene_dir:
         from surfcli.rig.sim.scene import load_scene
@@ -110,7 +134,7 @@ def usplan(run_dir, side, points, step_mm, input_path, robot, force_n, allow_par
         scene = load_scene(scene_dir)
         collider = SceneCollider.from_scene(scene, config.clearance_m)
     subject_mask, subject_source = subject_cluster(cloud)
-    res = plan_probe_trajectory(cloud.points, config, base_T_cloud=base_T_scene,
+    res = plan_probe_trajectory(cloud.points, config, base_T_cloud=base_T_cloud,
                                 scene_collider=collider, base_T_scene=base_T_scene,
                                 subject_mask=subject_mask)
     if not res.all_reachable and not allow_partial:
@@ -118,6 +142,27 @@ def usplan(run_dir, side, points, step_mm, input_path, robot, force_n, allow_par
                                hint="try --robot ur5e, the other --side, or --allow-partial")
     if not res.all_reachable:
         console.warn(res.unreachable_summary())
+    arm = hw_program = hw_summary = None
+    if hw_rig is not None:
+        if not res.all_reachable:
+            from surfcli.errors import SafetyError
+
+            raise SafetyError("the hardware arm does not run a partial probe plan",
+                              hint="drop --allow-partial and fix the unreachable poses")
+        from surfcli.rig.hardware import build_hardware
+        from surfcli.rig.hardware.probe import probe_program
+
+        subject = cloud.points[res.subject_mask] @ base_T_cloud[:3, :3].T + base_T_cloud[:3, 3]
+        arm = build_hardware(config, rig_file, execute=execute, surface_points=subject,
+                             camera=False)[0].robot
+        try:
+            hw_program, hw_summary = probe_program(arm, res.poses_base, res.approach_base,
+                                                   res.retreat_base, config.probe.tool_T_tcp,
+                                                   force_n, config.speed_m_s)
+        except BaseException:
+            arm.close()
+            raise
+        hw_summary.update(dry_run=not execute, robot_host=arm.hw.robot_host)
     evaluation = None
     if scene is not None:
         from surfcli.evaluation.vessel_coverage import (evaluate_probe_trajectory,
@@ -155,6 +200,22 @@ def usplan(run_dir, side, points, step_mm, input_path, robot, force_n, allow_par
         r.output(out / "program.script")
         if evaluation is not None:
             r.output(write_json(out / "evaluation.json", "usplan-eval", 1, evaluation))
+        if hw_program is not None:
+            write_text(out / "hardware_program.script", hw_program)
+            r.output(out / "hardware_program.script")
+            if execute:
+                from surfcli.rig.hardware.probe import execute_probe_plan
+
+                try:
+                    execute_probe_plan(arm, hw_program, res.retreat_base,
+                                       float(res.time_s[-1]) + 2 * config.approach_m /
+                                       hw_summary["approach_speed_m_s"])
+                finally:
+                    arm.close()
+            else:
+                arm.close()
+            hw_summary["executed"] = bool(execute)
+            r.results["hardware"] = hw_summary
         if not no_figure:
             from surfcli.report.usplan_figure import draw_usplan_figure
 
@@ -171,6 +232,8 @@ def usplan(run_dir, side, points, step_mm, input_path, robot, force_n, allow_par
         if evaluation:
             r.results.update(evaluation)
     summary = {**res.summary(), "evaluation": evaluation, "dir": str(out)}
+    if hw_summary is not None:
+        summary["hardware"] = hw_summary
     if as_json:
         console.emit_json(summary)
     else:
@@ -178,4 +241,6 @@ def usplan(run_dir, side, points, step_mm, input_path, robot, force_n, allow_par
     rows = [(k, v) for k, v in res.summary().items()]
     if evaluation:
         rows += [(k, v) for k, v in evaluation.items()]
+    if hw_summary is not None:
+        rows += [(f"hardware {k}", v) for k, v in hw_summary.items()]
     console.table(f"usplan {side}", rows)

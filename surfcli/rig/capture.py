@@ -4,6 +4,13 @@ Frames are written into a hidden temporary folder beside the capture and the fol
 renamed into place when the last frame and ``trajectory.json`` are complete, so a capture
 killed half way leaves nothing behind, and an existing capture of the same name is replaced
 only by a complete new one (and only with ``overwrite``).
+
+On the hardware rig a failure half way (a camera that disconnects, a protective stop, a
+lost connection, SIGINT/SIGTERM) keeps the frames recorded so far: the folder is completed
+with a ``trajectory.json`` that says ``"complete": false`` and why it stopped, and the
+exception is re-raised with the partial ``CaptureResult`` attached as ``partial_capture``.
+Frame timestamps there are host seconds since the capture started, read when each frame
+is taken.
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -30,7 +38,8 @@ class CaptureConfig:
     """Configuration of ``surfcli capture`` (written to ``config/capture.json``)."""
 
     rig: str = "sim"
-    """Rig backend: ``sim`` (ray-cast sensor over a scene) or ``replay`` (recorded frames)."""
+    """Rig backend: ``sim`` (ray-cast sensor over a scene), ``replay`` (recorded frames) or
+    ``hardware`` (a UR arm and a depthai camera, ``surfcli.rig.hardware``)."""
     sensor: str = "d435i"
     """Sensor model of the simulated rig (``d435i``, ``phoxi-m``)."""
     robot: str | None = None
@@ -48,6 +57,8 @@ class CaptureConfig:
     """Pause before each frame, seconds (added to the timestamps)."""
     sensor_overrides: dict[str, Any] = field(default_factory=dict)
     """Sensor-model parameters to override (e.g. ``{"disparity_sigma_px": 0}``)."""
+    execute: bool = False
+    """Hardware rig: move the arm (without it a hardware capture is a dry run)."""
 
 
 @dataclass
@@ -89,27 +100,31 @@ def record(run: RunDir, name: str, rig: Rig, planned_base_T_cam: np.ndarray,
                          hint="choose another --name or pass --overwrite")
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=final.parent))
-    try:
-        entries, valid, t, files = [], [], 0.0, []
-        prev = None
-        for i, pose in enumerate(planned_base_T_cam):
-            if prev is not None:
-                t += float(np.linalg.norm(pose[:3, 3] - prev[:3, 3])) / config.speed_m_s
-            t += config.settle_s
-            prev = pose
-            rig.move_camera(pose)
-            frame = rig.capture(index=i, timestamp=t)
-            fname = frame_filename(i)
-            write_frame(tmp / fname, frame, depth_scale=depth_scale, durable=False)
-            files.append(fname)
-            valid.append(float(np.mean(frame.depth_m > 0)))
-            entries.append(_pose_entry(i, pose, frame, fname))
-            if on_frame:
-                on_frame(i)
-        write_json(tmp / "trajectory.json", "trajectory", 1,
-                   {"frame": "base", "units": "m", "sensor": config.sensor if config.rig == "sim"
-                    else rig.camera.name, "rig": config.rig, "base_T_scene": rig.base_T_scene,
-                    "tool_T_cam": rig.tool_T_cam, "poses": entries})
+    hardware = config.rig == "hardware"
+    entries: list[dict[str, Any]] = []
+    valid: list[float] = []
+    files: list[str] = []
+    t, t0 = 0.0, time.monotonic()
+
+    def result() -> CaptureResult:
+        return CaptureResult(name=name, path=final, frames=len(entries),
+                             valid_fraction=float(np.mean(valid)) if valid else 0.0,
+                             sensor=entries[0].get("extra", {}).get("sensor", config.sensor)
+                             if entries else config.sensor,
+                             seconds_robot=t, files=[final / f for f in files] +
+                             [final / "trajectory.json"])
+
+    def finish(stopped: str | None = None) -> None:
+        body = {"frame": "base", "units": "m",
+                "sensor": config.sensor if config.rig == "sim" else rig.camera.name,
+                "rig": config.rig, "base_T_scene": rig.base_T_scene,
+                "tool_T_cam": rig.tool_T_cam, "poses": entries}
+        if hardware:
+            body["complete"] = stopped is None
+            body["planned_frames"] = len(planned_base_T_cam)
+            if stopped is not None:
+                body["stopped"] = stopped
+        write_json(tmp / "trajectory.json", "trajectory", 1, body)
         for fname in files:  # frames were written without fsync: make them durable once
             fsync_file(tmp / fname)
         if final.exists():
@@ -119,15 +134,38 @@ def record(run: RunDir, name: str, rig: Rig, planned_base_T_cam: np.ndarray,
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+
+    try:
+        prev = None
+        for i, pose in enumerate(planned_base_T_cam):
+            if not hardware:
+                if prev is not None:
+                    t += float(np.linalg.norm(pose[:3, 3] - prev[:3, 3])) / config.speed_m_s
+                t += config.settle_s
+            prev = pose
+            rig.move_camera(pose)
+            if hardware:  # the arm has arrived and settled: host time of the frame
+                t = time.monotonic() - t0
+            frame = rig.capture(index=i, timestamp=t)
+            fname = frame_filename(i)
+            write_frame(tmp / fname, frame, depth_scale=depth_scale, durable=False)
+            files.append(fname)
+            valid.append(float(np.mean(frame.depth_m > 0)))
+            entries.append(_pose_entry(i, pose, frame, fname))
+            if on_frame:
+                on_frame(i)
+        finish()
+    except BaseException as exc:
+        if hardware and entries and tmp.is_dir():
+            try:
+                finish(stopped=f"{type(exc).__name__}: {exc}")
+                exc.partial_capture = result()  # type: ignore[attr-defined]
+            except Exception:  # noqa: BLE001 - keep the original failure
+                shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return CaptureResult(name=name, path=final, frames=len(entries),
-                         valid_fraction=float(np.mean(valid)) if valid else 0.0,
-                         sensor=entries[0].get("extra", {}).get("sensor", config.sensor)
-                         if entries else config.sensor,
-                         seconds_robot=t, files=[final / f for f in files] +
-                         [final / "trajectory.json"])
+    return result()
 
 
 def config_dict(config: CaptureConfig) -> dict[str, Any]:

@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from surfcli.errors import InputError, SafetyError
+from surfcli.errors import InputError
 from surfcli.rig.protocols import Rig
 
 
@@ -68,9 +68,16 @@ def build_replay(source: str | Path, config) -> tuple[Rig, float]:
     return Rig(camera, FreeMount(0.0, 0.0, seed=0), backend="replay"), camera.depth_scale
 
 
-def build_hardware(*_args, **_kw) -> tuple[Rig, float]:
-    raise SafetyError("the hardware rig (ur-rtde arm, depthai camera) is not built yet "
-                      "(tracked in issue 11); use --rig sim or --rig replay")
+def build_hardware(config, rig_file: str | Path | None = None, execute: bool = False,
+                   surface_points: np.ndarray | None = None,
+                   camera: bool = True) -> tuple[Rig, float]:
+    """The hardware rig (``surfcli.rig.hardware.build_hardware``): a UR arm through ur-rtde
+    and a depthai camera, from the rig file's ``hardware`` and ``envelope`` blocks. A dry
+    run (``execute=False``) plans and checks only: nothing is sent, the camera stays shut."""
+    from surfcli.rig.hardware import build_hardware as _build
+
+    return _build(config, rig_file=rig_file, execute=execute, surface_points=surface_points,
+                  camera=camera)
 
 
 RIGS: dict[str, Callable[..., tuple[Rig, float]]] = {"sim": build_sim, "replay": build_replay,

@@ -15,8 +15,12 @@ and defaults to ``default_rig(robot)``::
      "table_region_m": {"min": [-0.45, -0.25], "max": [0.45, 0.25]},
      "error_model": {"encoder_sigma_rad": 1e-4, "dh_sigma_m": 5e-4, "base_sigma_m": 1e-3,
                      "base_sigma_rad": 1e-3, "trans_sigma_m": 1e-3, "rot_sigma_rad": 2e-3,
-                     "seed": 0}}
+                     "seed": 0},
+     "envelope": {...},                    # hardware rig: the safety envelope
+     "hardware": {...}}                    # hardware rig: robot address, camera, motion
 
+``envelope`` and ``hardware`` are parsed by ``surfcli.rig.hardware.envelope`` and described
+in ``docs/hardware.md``; the simulated rig ignores them, ``--rig hardware`` requires both.
 ``trans_sigma_m`` / ``rot_sigma_rad`` are the free mount's per-move pose error; the other
 error fields are the arm's (``ArmErrorModel``).
 """
@@ -99,6 +103,10 @@ class RigFile:
     error : ArmErrorModel
     free_trans_sigma_m, free_rot_sigma_rad : float
         Free-mount pose error per move.
+    envelope : surfcli.rig.hardware.envelope.Envelope or None
+        The hardware rig's safety envelope.
+    hardware : surfcli.rig.hardware.envelope.HardwareConfig or None
+        The hardware rig's robot address, camera and motion parameters.
     """
 
     robot: str = DEFAULT_ROBOT
@@ -114,6 +122,8 @@ class RigFile:
     error: ArmErrorModel = field(default_factory=ArmErrorModel)
     free_trans_sigma_m: float = 1e-3
     free_rot_sigma_rad: float = 2e-3
+    envelope: Any = None
+    hardware: Any = None
 
     # -- derived objects ------------------------------------------------------------------
     def model(self) -> RobotModel | None:
@@ -156,7 +166,9 @@ class RigFile:
                 "joint_accel_rad_s2": self.joint_accel_rad_s2, "clearance_m": self.clearance_m,
                 "table_region_m": {"min": list(self.table_region_m[0]),
                                    "max": list(self.table_region_m[1])},
-                "error_model": e}
+                "error_model": e,
+                **({"envelope": self.envelope.body()} if self.envelope is not None else {}),
+                **({"hardware": self.hardware.body()} if self.hardware is not None else {})}
 
 
 def default_rig(robot: str = DEFAULT_ROBOT, sensor: str = "d435i") -> RigFile:
@@ -209,7 +221,7 @@ def _joint_limits(value: Any, path: Path) -> np.ndarray | None:
 
 _KEYS = {"schema", "robot", "sensor", "sensor_body_m", "base_T_scene", "tool_T_cam",
          "joint_limits_rad", "joint_speed_rad_s", "joint_accel_rad_s2", "clearance_m",
-         "table_region_m", "error_model"}
+         "table_region_m", "error_model", "envelope", "hardware"}
 _ERROR_KEYS = {"encoder_sigma_rad", "dh_sigma_m", "base_sigma_m", "base_sigma_rad",
                "trans_sigma_m", "rot_sigma_rad", "seed"}
 
@@ -284,6 +296,15 @@ def load_rig_file(path: str | Path) -> RigFile:
                   table_region_m=(lo, hi), error=error,
                   free_trans_sigma_m=_num(err, "trans_sigma_m", 1e-3, path),
                   free_rot_sigma_rad=_num(err, "rot_sigma_rad", 2e-3, path))
+    if "envelope" in doc or "hardware" in doc:
+        from surfcli.rig.hardware import envelope as henv
+
+        if "envelope" in doc:
+            rig.envelope = henv.parse_envelope(doc["envelope"], path)
+        if "hardware" in doc:
+            rig.hardware = henv.parse_hardware(doc["hardware"], path)
+        if rig.envelope is not None and rig.hardware is not None:
+            henv.check_against_envelope(rig.hardware, rig.envelope, path)
     model = rig.model()
     if model is not None:
         gap = table_reach_gap(model, rig.base_T_scene, rig.table_region_m)

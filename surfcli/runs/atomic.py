@@ -28,6 +28,9 @@ def atomic_path(target: str | os.PathLike, suffix: str | None = None,
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".tmp-{target.stem}-", suffix=suffix or target.suffix,
                                dir=target.parent)
+    # mkstemp makes the file 0600; give it the mode a plain open() would (0666 less umask),
+    # so results stay readable by the group and others as the user's umask intends
+    os.fchmod(fd, 0o666 & ~_umask())
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -38,6 +41,12 @@ def atomic_path(target: str | os.PathLike, suffix: str | None = None,
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def fsync_file(path: str | os.PathLike) -> None:

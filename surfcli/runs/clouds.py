@@ -89,8 +89,11 @@ def check_cloud(cloud: Cloud, what: str, min_points: int = 1) -> Cloud:
 def _read_o3d(path: Path) -> Cloud:
     import open3d as o3d
 
-    pcd = o3d.t.io.read_point_cloud(str(path), remove_nan_points=False,
-                                    remove_infinite_points=False)
+    from surfcli.stdio import native_stdout_to_stderr
+
+    with native_stdout_to_stderr():  # Open3D reports a bad file on fd 1
+        pcd = o3d.t.io.read_point_cloud(str(path), remove_nan_points=False,
+                                        remove_infinite_points=False)
     if "positions" not in pcd.point:
         raise InputError(f"{path}: no points in file (empty or not a point cloud)")
     pts = pcd.point.positions.numpy().astype(np.float64).reshape(-1, 3)

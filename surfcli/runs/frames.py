@@ -112,8 +112,12 @@ def write_frame(path: str | Path, frame: Frame, depth_scale: float = DEFAULT_DEP
                 buf = io.BytesIO()
                 np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=False)
                 # A JPEG does not deflate: store it as it is.
-                zf.writestr(key + ".npy", buf.getvalue(),
-                            compress_type=zipfile.ZIP_STORED if key == "color_jpeg" else None)
+                # A fixed member date: the same frame gives the same bytes on every run.
+                info = zipfile.ZipInfo(key + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.external_attr = 0o600 << 16
+                zf.writestr(info, buf.getvalue(), compresslevel=1,
+                            compress_type=zipfile.ZIP_STORED if key == "color_jpeg"
+                            else zipfile.ZIP_DEFLATED)
     return path
 
 

@@ -57,6 +57,25 @@ def check_name(name: str, what: str = "name") -> str:
     return name
 
 
+_invoked_as: list[list[str]] = []
+"""Stack of argv overrides: a command run as a step of ``surfcli scan`` is recorded with its
+own command line, not scan's."""
+
+
+@contextmanager
+def invoked_as(argv: list[str]) -> Iterator[None]:
+    """Record commands started inside this block with ``argv`` (see ``RunDir.record``)."""
+    _invoked_as.append(list(argv))
+    try:
+        yield
+    finally:
+        _invoked_as.pop()
+
+
+def _current_argv() -> list[str]:
+    return list(_invoked_as[-1]) if _invoked_as else list(sys.argv)
+
+
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
@@ -172,7 +191,7 @@ class RunDir:
                seed: int | None = None, argv: list[str] | None = None) -> Iterator["CommandRecord"]:
         """Record one command in the manifest: see the module docstring."""
         self.ensure()
-        rec = CommandRecord(self, command, argv if argv is not None else list(sys.argv),
+        rec = CommandRecord(self, command, argv if argv is not None else _current_argv(),
                             config or {}, seed)
         try:
             yield rec
@@ -188,6 +207,15 @@ class RunDir:
             raise
         else:
             rec.finish(0, None)
+
+    def set_job(self, job: str) -> None:
+        """Claim the run for a job (``rus`` or ``wound``); refuse a run of another job."""
+        def claim(doc):
+            if doc.get("job") not in (None, job):
+                raise InputError(f"{self.root}: this run belongs to the {doc['job']!r} job, "
+                                 f"not {job!r}", hint="choose a new run directory")
+            doc["job"] = job
+        self.update_manifest(claim)
 
     def write_config(self, stage: str, config: dict[str, Any]) -> Path:
         return write_json(self.config_path(stage), "config", 1, {"stage": stage,

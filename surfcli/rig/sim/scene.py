@@ -182,7 +182,11 @@ def _read_mesh_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | No
                          ", ".join(MESH_EXTENSIONS))
     if not path.is_file() or path.stat().st_size == 0:
         raise InputError(f"{path}: missing or empty mesh file")
-    m = o3d.io.read_triangle_mesh(str(path), enable_post_processing=False, print_progress=False)
+    from surfcli.stdio import native_stdout_to_stderr
+
+    with native_stdout_to_stderr():  # Open3D reports a bad file on fd 1
+        m = o3d.io.read_triangle_mesh(str(path), enable_post_processing=False,
+                                      print_progress=False)
     v = np.asarray(m.vertices)
     t = np.asarray(m.triangles)
     if len(v) < 3 or len(t) < 1:

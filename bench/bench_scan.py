@@ -1,0 +1,50 @@
+"""``surfcli scan --job rus`` end to end on the default leg phantom: the paper's CEM settings
+(7 epochs x 10 agents) against the 5-minute target, and ``--quick`` against 1 minute; and the
+wound job (``--quick``). Each is one run of the command as a user types it (a fresh process,
+imports included); the load average is recorded because the machine is shared."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _scan(root: Path, *args: str) -> tuple[float, dict]:
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "surfcli", "scan", str(root), *args, "--json"],
+                       capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"scan failed: {p.stderr.strip().splitlines()[-1:]}")
+    return wall, json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _steps(summary: dict) -> str:
+    return ", ".join(f"{s['name']} {s['seconds']:.1f}" for s in summary["steps"])
+
+
+def run() -> list[dict]:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, args, target in (("rus_quick", ["--job", "rus", "--quick"], "< 60"),
+                                    ("rus_paper_cem", ["--job", "rus"], "< 300"),
+                                    ("wound_quick", ["--job", "wound", "--quick"], "-")):
+            wall, s = _scan(Path(tmp) / label, *args)
+            load = os.getloadavg()[0]
+            res = s["summary"]
+            key = (f"best score {res.get('optimize_best_score', 0):.4f} in "
+                   f"{res.get('optimize_sweeps')} sweeps, final score {res.get('score', 0):.4f}, "
+                   f"F {res.get('fscore', 0):.3f}, vessel coverage {res.get('vessel_coverage')}"
+                   if "rus" in label else
+                   f"{res.get('views')} views ({res.get('stop_reason')}), accuracy "
+                   f"{res.get('accuracy_mean_mm', 0):.3f} mm, F {res.get('fscore', 0):.3f}")
+            rows.append({"name": f"scan.{label}", "value": round(wall, 1), "unit": "s",
+                         "target": target,
+                         "note": f"seed 0, report included; {key}; steps (s): {_steps(s)}; "
+                                 f"load average {load:.1f} on 2 cores"})
+    return rows

@@ -1,0 +1,1 @@
+"""Jobs made of subcommands: ``surfcli scan`` (the engine, and the rus and wound step lists)."""

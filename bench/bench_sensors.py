@@ -3,8 +3,16 @@
 ``run()`` returns one row per measurement for ``bench/run.py``. The scene is a 4 m table
 plane and a leg-sized cylinder (r = 7 cm, 60 cm long, ~40k triangles, vertex colours, so
 the barycentric colour path is timed) lying on it; the camera looks down from the sensor's
-typical working distance. Times are wall-clock medians; the note adds the process CPU time
-per frame, which is the better figure when other work shares the machine.
+typical working distance. A second d435i case is the leg phantom (``make_phantom("leg", 0)``,
+100k triangles) seen from 0.55 m, the sample data's ``leg_top`` frame. Times are wall-clock
+medians; the note adds the process CPU time per frame, which is the better figure when other
+work shares the machine.
+
+The one-thread d435i rows also time the same sensor with its numpy steps
+(``use_kernels=False``: the implementation before the compiled loops of
+``surfcli/rig/sim/kernels.py``, which gives the same frames bit for bit), interleaved in the
+same process, and report the ratio. Run ``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python
+bench/bench_sensors.py`` for the rows alone.
 """
 
 from __future__ import annotations
@@ -37,7 +45,7 @@ def _scene():
 
 def _time(sensor, raycaster, pose, n: int) -> tuple[float, float]:
     rng = np.random.default_rng(0)
-    sensor.render(raycaster, pose, rng)  # warm-up: tables, caches
+    sensor.render(raycaster, pose, rng)  # warm-up: tables, caches, compiled loops
     wall, cpu = [], []
     for _ in range(n):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -47,15 +55,57 @@ def _time(sensor, raycaster, pose, n: int) -> tuple[float, float]:
     return float(np.median(wall)) * 1e3, float(np.median(cpu)) * 1e3
 
 
+def _time_pair(name: str, scene, z: float, n: int) -> dict[str, tuple[float, float]]:
+    """Median wall and CPU ms per frame, one thread, of the sensor with its compiled loops
+    ("fast") and with its numpy steps ("numpy"), frames interleaved so that both see the
+    same machine load."""
+    from surfcli.geometry.transforms import pose_from_xyz_rpy
+    from surfcli.rig.sim.raycast import SceneRaycaster
+    from surfcli.rig.sim.sensors import get_sensor
+
+    pose = pose_from_xyz_rpy([0.0, 0.0, z])
+    runs = {}
+    for label, kernels in (("fast", True), ("numpy", False)):
+        rc = SceneRaycaster(scene, nthreads=1)
+        rc.use_kernels = kernels
+        s = get_sensor(name)
+        s.use_kernels = kernels
+        rng = np.random.default_rng(0)
+        s.render(rc, pose, rng)  # warm-up
+        runs[label] = (s, rc, rng, [], [])
+    for _ in range(n):
+        for s, rc, rng, wall, cpu in runs.values():
+            t0, c0 = time.perf_counter(), time.process_time()
+            s.render(rc, pose, rng)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+    return {k: (float(np.median(v[3])) * 1e3, float(np.median(v[4])) * 1e3)
+            for k, v in runs.items()}
+
+
 def run() -> list[dict]:
     from surfcli.geometry.transforms import pose_from_xyz_rpy
+    from surfcli.rig.sim import kernels
+    from surfcli.rig.sim.phantoms import make_phantom
     from surfcli.rig.sim.raycast import SceneRaycaster
     from surfcli.rig.sim.sensors import get_sensor
 
     scene = _scene()
     rows = []
-    cases = [("d435i 848x480 frame render (1 thread)", "d435i", {}, 1, 0.5, 20, "< 50 ms"),
-             ("d435i 848x480 frame render (default threads)", "d435i", {}, 0, 0.5, 20,
+    note_k = "" if kernels.HAVE_NUMBA else " (numba missing: numpy steps)"
+    for label, sc, z, what in (
+            ("d435i 848x480 frame render (1 thread)", scene, 0.5,
+             "a table and a 40k-triangle cylinder"),
+            ("d435i 848x480 frame render, leg phantom (1 thread)", make_phantom("leg", 0), 0.55,
+             "the leg phantom (seed 0, 100k triangles)")):
+        t = _time_pair("d435i", sc, z, 20)
+        (wall, cpu), (rwall, rcpu) = t["fast"], t["numpy"]
+        rows.append({"name": label, "value": round(wall, 1), "unit": "ms", "target": "< 50 ms",
+                     "reference": round(rwall, 1), "ratio": round(rwall / wall, 2),
+                     "note": f"median of 20{note_k}; CPU {cpu:.1f} ms/frame; numpy steps "
+                             f"(same frames) {rwall:.1f} ms, CPU {rcpu:.1f} ms, interleaved; "
+                             f"camera {z} m above {what}"})
+    cases = [("d435i 848x480 frame render (default threads)", "d435i", {}, 0, 0.5, 20,
               "< 50 ms"),
              ("phoxi-m 1032x772 frame render (1 thread)", "phoxi-m", {}, 1, 0.65, 10, ""),
              ("phoxi-m 1032x772 frame render (default threads)", "phoxi-m", {}, 0, 0.65, 10,

@@ -16,6 +16,7 @@ import pytest
 from surfcli.errors import InputError
 from surfcli.geometry.transforms import pose_from_xyz_rpy
 from surfcli.rig.protocols import Camera
+from surfcli.rig.sim import kernels
 from surfcli.rig.sim.raycast import SceneRaycaster
 from surfcli.rig.sim.scene import Material, Scene, SceneMesh
 from surfcli.rig.sim.sensors import SENSORS, SimCamera, get_sensor, sensor_data
@@ -347,3 +348,71 @@ def test_every_parameter_has_a_source_and_resolutions_select_size():
     assert math.isclose(full.expected_depth_rms(0.65), half.expected_depth_rms(0.65))
     assert math.isclose(half.expected_depth_rms(0.65), math.hypot(1e-4, 1e-4))
     assert half.depth_scale == 2e-5 and get_sensor("d435i").depth_scale == 1e-4
+
+
+# -- compiled loops ------------------------------------------------------------------------------
+
+
+def _mixed_scene() -> SceneRaycaster:
+    """A table, a box with per-vertex colours (the barycentric colour path), a dark
+    specular tile and a half-transparent pane: every branch of the per-pixel steps."""
+    box = box_mesh()
+    box.vertex_colors = np.random.default_rng(5).uniform(0.1, 0.9, (8, 3))
+    tile = plane_mesh(size=0.08, z=0.001, name="tile", role="occluder",
+                      material=Material(ir_albedo=0.12, specularity=0.6))
+    tile.vertices = tile.vertices + [0.09, 0.06, 0.0]
+    pane = plane_mesh(size=0.1, z=0.2, name="pane", role="occluder",
+                      material=Material(transparency=0.5))
+    pane.vertices = pane.vertices + [-0.08, -0.05, 0.0]
+    return SceneRaycaster(Scene("mixed", [plane_mesh(role="table"), box, tile, pane]))
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed: numpy steps only")
+@pytest.mark.parametrize("name,kw,xyz,rpy", [
+    ("d435i", {}, (0.03, -0.02, 0.5), None),
+    ("d435i", {}, (0.02, 0.01, 0.45), (0.3, -0.2, 0.5)),
+    ("d435i", {"color_offset_px": [-3, 2], "noise_corr_sigma_px": 0.0}, (0.0, 0.0, 0.4), None),
+    ("d435i", {"color_offset_px": [0.5, 0], "color_read_noise": 0.0, "color_shot_noise": 0.0,
+               "disparity_sigma_px": 0.0}, (0.01, 0.0, 0.35), (0.0, 0.2, 0.0)),
+    ("phoxi-m", {}, (0.03, -0.02, 0.65), (0.1, 0.25, 0.0)),
+])
+def test_compiled_loops_give_the_numpy_frames_bit_for_bit(name, kw, xyz, rpy):
+    T = pose_from_xyz_rpy(list(xyz), rpy)
+    fast_rc, ref_rc = _mixed_scene(), _mixed_scene()
+    ref_rc.use_kernels = False
+    fast, ref = get_sensor(name, **kw), get_sensor(name, **kw)
+    ref.use_kernels = False
+    for seed in (0, 1):
+        a = fast.render(fast_rc, T, np.random.default_rng(seed))
+        b = ref.render(ref_rc, T, np.random.default_rng(seed))
+        assert 0.2 < a.valid().mean() < 0.99  # something of every kind of hole
+        assert np.array_equal(a.depth_m, b.depth_m), int((a.depth_m != b.depth_m).sum())
+        assert np.array_equal(a.color, b.color), int((a.color != b.color).sum())
+        assert a.depth_m.dtype == np.float32 and a.color.dtype == np.uint8
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed: numpy steps only")
+def test_compiled_rays_are_open3ds_pinhole_rays():
+    fast, ref = get_sensor("d435i"), get_sensor("d435i")
+    ref.use_kernels = False
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        T = pose_from_xyz_rpy(list(rng.normal(size=3)), tuple(rng.uniform(-3, 3, size=3)))
+        assert np.array_equal(fast._rays(T), ref._rays(T))
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed: numpy steps only")
+def test_compiled_incidence_equals_numpy_including_misses(box_rc):
+    s = get_sensor("d435i")
+    rays = s._rays(down(0.5))
+    rays[:1000, 5] *= -1  # pointing up: misses, zero normals
+    box_rc.use_kernels = True
+    a = box_rc.cast_rays(rays, direction_norm=s._dir_norm)
+    box_rc.use_kernels = False
+    try:
+        b = box_rc.cast_rays(rays, direction_norm=s._dir_norm)
+    finally:
+        box_rc.use_kernels = True
+    assert np.array_equal(a.cos_incidence, b.cos_incidence)
+    assert np.array_equal(a.normal, b.normal)
+    assert np.all(a.cos_incidence[:1000] == 0) and np.all(a.normal[:1000] == 0)

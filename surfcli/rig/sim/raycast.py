@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from surfcli.rig.sim import kernels
 from surfcli.rig.sim.scene import Scene
 
 # Rays that pass a transparent surface restart this far (metres) beyond it, so the new cast
@@ -70,6 +71,11 @@ class RayHits:
         self._raw_normal = raw_normal
         self._ndotd = ndotd
         self._cache: dict[str, np.ndarray] = {}
+
+    @property
+    def uv(self) -> np.ndarray:
+        """(n, 2) float32 Open3D barycentrics: hit = (1 - u - v) v0 + u v1 + v v2."""
+        return self._uv
 
     @property
     def hit(self) -> np.ndarray:
@@ -139,6 +145,10 @@ class SceneRaycaster:
     nthreads : int
         Threads for Embree; 0 lets Open3D decide (all cores). Benchmarks pass 1.
     """
+
+    #: Use the compiled loops of ``surfcli.rig.sim.kernels`` when numba is installed (same
+    #: results; False selects the numpy steps, which tests compare against).
+    use_kernels: bool = True
 
     def __init__(self, scene: Scene, nthreads: int = 0):
         import open3d as o3d
@@ -295,12 +305,17 @@ class SceneRaycaster:
         # INVALID_ID (2^32 - 1) read as int32 is -1: the miss marker, without a copy.
         triangle = prim.view(np.int32)
         d = rays[:, 3:]
-        ndotd = np.einsum("ij,ij->i", nrm, d)
         dn = np.sqrt(np.einsum("ij,ij->i", d, d)) if direction_norm is None \
             else direction_norm
-        cos_incidence = np.abs(ndotd)
-        cos_incidence /= dn  # a zero direction gives nan: such a ray is meaningless anyway
-        np.minimum(cos_incidence, np.float32(1.0), out=cos_incidence)
+        if kernels.HAVE_NUMBA and self.use_kernels and nrm.dtype == np.float32:
+            # One loop instead of four numpy passes; the same float32 operations.
+            ndotd, cos_incidence = kernels.incidence(
+                np.ascontiguousarray(nrm), rays, np.ascontiguousarray(dn, dtype=np.float32))
+        else:
+            ndotd = np.einsum("ij,ij->i", nrm, d)
+            cos_incidence = np.abs(ndotd)
+            cos_incidence /= dn  # a zero direction gives nan: such a ray is meaningless
+            np.minimum(cos_incidence, np.float32(1.0), out=cos_incidence)
         return RayHits(self, t=t, mesh_index=mesh_index, triangle=triangle, uv=uv,
                        raw_normal=nrm, ndotd=ndotd, cos_incidence=cos_incidence,
                        layers=layers)
@@ -324,6 +339,15 @@ class SceneRaycaster:
             o += fc[:, 6 + c] * w2
             o *= hit
         return out
+
+    def color_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What ``_color_planar`` reads, for ``kernels.shade_color``: the per-mesh colours
+        ((n_meshes + 1, 3) float32, last row a miss) when every mesh has one colour, else an
+        empty (0, 3) array; the (m, 9) face colours (a (1, 9) dummy when unused); and the
+        per-mesh triangle offsets."""
+        if self._uniform_color is not None:
+            return (self._uniform_color, np.zeros((1, 9), np.float32), self._tri_offset)
+        return np.zeros((0, 3), np.float32), self._face_colors(), self._tri_offset
 
     def _label(self, hits: RayHits) -> np.ndarray:
         """(n,) int32 label of ``hits`` (see ``RayHits.label``)."""

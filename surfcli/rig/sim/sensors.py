@@ -35,6 +35,14 @@ has ``key <= key(u)`` (it lies in front of the segment, or behind something that
 reverse running minimum of ``key`` along each row finds those candidates in one pass, and
 the ray cast confirms them, so the result equals the exact test (``tests/test_sensors.py``
 compares the two) at a few per cent of its cost.
+
+Speed: with numba installed, every per-pixel step after the Embree cast (and the ray set-up)
+runs as one compiled loop from ``surfcli/rig/sim/kernels.py`` that repeats the numpy steps'
+float32 operations in the same order and takes the same random draws, so the frames are
+bit-identical (``use_kernels = False`` selects the numpy steps; the tests compare both).
+That brings the physics of an 848x480 d435i frame from ~35-45 ms to ~15 ms on one core;
+the cast itself (~35 ms for 407k rays, mostly Open3D's per-ray overhead: ~25 ms even against
+a single plane) is the rest.
 """
 
 from __future__ import annotations
@@ -48,7 +56,8 @@ import numpy as np
 
 from surfcli.errors import InputError
 from surfcli.rig.frame import Frame
-from surfcli.rig.sim.raycast import SceneRaycaster
+from surfcli.rig.sim import kernels
+from surfcli.rig.sim.raycast import RayHits, SceneRaycaster
 
 SENSORS_FILE = "sensors.json"
 SHADOW_MODES = ("image", "raycast", "none")
@@ -182,6 +191,10 @@ class TriangulationSensor:
     """
 
     name: ClassVar[str] = ""
+    #: Run the per-pixel steps as the compiled loops of ``surfcli.rig.sim.kernels`` when
+    #: numba is installed: bit-identical frames, several times faster. False (or no numba)
+    #: selects the numpy steps, the reference the tests compare the loops against.
+    use_kernels: bool = True
 
     def __init__(self, **overrides: Any):
         entry = sensor_data()["sensors"][self.name]
@@ -328,6 +341,8 @@ class TriangulationSensor:
         h, w = self.height, self.width
         rays = self._rays(T)
         hits = raycaster.cast_rays(rays, rng, direction_norm=self._dir_norm)
+        if self._fast():
+            return self._render_fast(raycaster, T, hits, rng)
         z = hits.t  # (n,) depth along the optical axis (dirs have camera z = 1)
         hit = hits.mesh_index >= 0
         z = np.where(hit, z, np.float32(0.0))
@@ -345,6 +360,24 @@ class TriangulationSensor:
                      K=self.K.copy(), base_T_cam=T.copy(), base_T_cam_true=T.copy(),
                      sensor=self.name)
 
+    def _render_fast(self, raycaster: SceneRaycaster, T: np.ndarray, hits: RayHits,
+                     rng: np.random.Generator) -> Frame:
+        """``render`` after the cast with the compiled loops: the same steps, the same
+        random draws in the same order, the same frame bit for bit."""
+        h, w = self.height, self.width
+        z, hit, valid = kernels.depth_hits(hits.t, hits.mesh_index,
+                                           np.float32(self.min_range),
+                                           np.float32(self.max_range))
+        cos_i = hits.cos_incidence
+        ok = self._seen_by_emitter(raycaster, T, z, hit, valid)
+        kept = self._survives_dropout(rng, cos_i, hits.mesh_index, raycaster)
+        depth = self._noisy_depth(rng, z, hits.mesh_index, raycaster.mesh_ir_albedo)
+        depth = self._flying_pixels(rng, depth, z, hit)
+        depth = kernels.finish_depth(depth, valid, ok, kept, h, w)
+        color = self._color(rng, None, cos_i, hits, raycaster)
+        return Frame(depth_m=depth, color=color, K=self.K.copy(), base_T_cam=T.copy(),
+                     base_T_cam_true=T.copy(), sensor=self.name)
+
     # -- the steps ------------------------------------------------------------------------------
 
     def _rays(self, base_T_cam: np.ndarray) -> np.ndarray:
@@ -357,14 +390,24 @@ class TriangulationSensor:
         Open3D samples pixel centres at ``u + 0.5``; shifting the principal point by half a
         pixel gives OpenCV's convention (centres at integer ``u``), as ``Frame`` assumes.
         """
-        o3d = self._o3d()
         K = self.K.copy()
         K[0, 2] += 0.5
         K[1, 2] += 0.5
         cam_T_base = np.linalg.inv(base_T_cam)
+        if self._fast():
+            # Open3D's arithmetic, written out (tests check it bit for bit): M = R K^-1 in
+            # float64 rounded to float32, direction = M [u + 0.5, v + 0.5, 1] in float32.
+            RT = cam_T_base[:3, :3].T
+            M = (RT @ np.linalg.inv(K)).astype(np.float32)
+            origin = (-RT @ cam_T_base[:3, 3]).astype(np.float32)
+            return kernels.rays_outer(M, origin, self.height, self.width)
+        o3d = self._o3d()
         r = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
             o3d.core.Tensor(K), o3d.core.Tensor(cam_T_base), self.width, self.height)
         return r.numpy().reshape(-1, 6)
+
+    def _fast(self) -> bool:
+        return kernels.HAVE_NUMBA and self.use_kernels
 
     @staticmethod
     def _o3d():
@@ -377,18 +420,24 @@ class TriangulationSensor:
         """(n,) bool: the second viewpoint has the point in its field of view and an
         unobstructed line of sight to it (stereo occlusion / projector shadow)."""
         B = np.float32(self.baseline_m)
+        mode = self.params["shadow_mode"]
+        ca, sa = np.float32(self._em_axes[0, 0]), np.float32(self._em_axes[0, 2])
+        tx, ty = self._em_tan
+        if mode == "image" and self._fast():
+            ok, cand = kernels.emitter_image(
+                z, hit, valid, self._xn, self._yn, self.height, self.width, B, ca, sa,
+                np.float32(tx), np.float32(ty), np.float32(2.0 / self.f_px),
+                np.float32(0.01 / self.f_px), np.float32(1e6), np.float32(0.005))
+            return self._confirm_shadows(raycaster, T, z, ok, cand)
         invz = np.divide(np.float32(1.0), z, out=np.zeros_like(z), where=hit)
         # key = (x - B) / z: the tangent of the angle at which a viewpoint at +B (looking
         # along +z) sees the point in the epipolar plane. Everything below needs only it.
         key = self._xn - B * invz
         # Field of view of the emitter, toed in by angle a about camera y: in its frame a
         # point has x_e / z = key cos a + sin a and z_e / z = cos a - key sin a.
-        ca, sa = np.float32(self._em_axes[0, 0]), np.float32(self._em_axes[0, 2])
         ze = ca - key * sa
-        tx, ty = self._em_tan
         ok = ((ze > 0) & (np.abs(key * ca + sa) <= np.float32(tx) * ze)
               & (np.abs(self._yn) <= np.float32(ty) * ze))
-        mode = self.params["shadow_mode"]
         if mode == "none":
             return ok
         h, w = self.height, self.width
@@ -401,6 +450,12 @@ class TriangulationSensor:
             # Margin (a hundredth of a pixel) keeps candidates conservative against float
             # rounding; the ray cast below decides.
             cand &= key >= right - np.float32(0.01 / self.f_px)
+        return self._confirm_shadows(raycaster, T, z, ok, cand)
+
+    def _confirm_shadows(self, raycaster: SceneRaycaster, T: np.ndarray, z: np.ndarray,
+                         ok: np.ndarray, cand: np.ndarray) -> np.ndarray:
+        """``ok`` with the candidates ``cand`` that the second viewpoint cannot see (a
+        segment cast from it) turned False."""
         idx = np.flatnonzero(cand)
         if idx.size:
             zi = z[idx].astype(np.float64)
@@ -458,8 +513,6 @@ class TriangulationSensor:
         of grazing incidence, low IR albedo and specularity."""
         p = self.params
         c0, c1 = self._cos_graze
-        # Linear in cos(theta) from grazing_start (keep all) to grazing_max (keep none).
-        keep = np.clip((cos_i - np.float32(c1)) / np.float32(c0 - c1), 0.0, 1.0)
         # The albedo and specular terms depend on the mesh only: per-mesh tables.
         lo, hi = float(p["albedo_dropout_lo"]), float(p["albedo_dropout_hi"])
         alb = raycaster.mesh_ir_albedo
@@ -469,10 +522,18 @@ class TriangulationSensor:
         # Away from the mirror direction a specular surface sends the pattern elsewhere;
         # near it (the light is at the camera) it saturates the imager.
         k_off = (k_alb * (1.0 - spec * float(p["specular_dropout"]))).astype(np.float32)
-        if not np.all(k_off[:-1] == 1.0):
+        k_on = (k_alb * (1.0 - spec)).astype(np.float32)
+        use_off, use_on = not np.all(k_off[:-1] == 1.0), bool(np.any(spec > 0))
+        if self._fast():
+            u = rng.random(cos_i.shape, dtype=np.float32)
+            return kernels.survives_dropout(u, cos_i, mesh_index, np.float32(c1),
+                                            np.float32(c0 - c1), k_off, use_off, k_on,
+                                            use_on, np.float32(self._cos_mirror))
+        # Linear in cos(theta) from grazing_start (keep all) to grazing_max (keep none).
+        keep = np.clip((cos_i - np.float32(c1)) / np.float32(c0 - c1), 0.0, 1.0)
+        if use_off:
             keep *= np.take(k_off, mesh_index)
-        if np.any(spec > 0):
-            k_on = (k_alb * (1.0 - spec)).astype(np.float32)
+        if use_on:
             near = np.flatnonzero(cos_i >= np.float32(self._cos_mirror))
             mi = mesh_index[near]
             keep[near] *= np.take(k_on, mi) / np.maximum(np.take(k_off, mi), 1e-6)
@@ -485,6 +546,8 @@ class TriangulationSensor:
         entry for a miss, indexed by ``mesh_index`` (-1 on a miss)."""
         p = self.params
         fB = np.float32(self.f_px * self.baseline_m)
+        if self._fast():
+            return self._noisy_depth_kernel(rng, z, mesh_index, mesh_albedo)
         zs = np.where(z > 0, z, np.float32(1.0))
         d = fB / zs
         sigma = self.disparity_sigma_px
@@ -508,6 +571,34 @@ class TriangulationSensor:
             out += self._calib
         return np.where(z > 0, out, np.float32(0.0)).astype(np.float32, copy=False)
 
+    def _noisy_depth_kernel(self, rng: np.random.Generator, z: np.ndarray,
+                            mesh_index: np.ndarray, mesh_albedo: np.ndarray) -> np.ndarray:
+        """``_noisy_depth`` as one compiled loop, drawing the same random numbers."""
+        p, h, w = self.params, self.height, self.width
+        sigma = self.disparity_sigma_px
+        empty = np.zeros(0, np.float32)
+        wt, inv_sumsq, scale = np.zeros(0, np.float64), np.float32(1.0), empty
+        if sigma > 0:
+            # correlated_noise: standard_normal(rng, (h, w)) draws these 16-bit indices.
+            idx16 = rng.integers(0, 65536, size=(h, w), dtype=np.uint16).reshape(-1)
+            cs = float(p["noise_corr_sigma_px"])
+            if cs > 0:
+                k = _gaussian_kernel(cs)
+                wt = k.astype(np.float64)
+                inv_sumsq = np.float32(1.0 / float((k.astype(np.float64) ** 2).sum()))
+            ref = float(p["albedo_ref"])
+            sc = np.sqrt(ref / np.maximum(mesh_albedo, 0.02)).astype(np.float32)
+            if not np.all(sc == 1.0):
+                scale = sc
+        else:
+            idx16 = np.zeros(0, np.uint16)
+        step = float(p["disparity_step_px"])
+        return kernels.noisy_depth(
+            z, idx16, _gauss_table(16), wt, inv_sumsq, h, w, np.float32(sigma), scale,
+            mesh_index, np.float32(self.f_px * self.baseline_m), np.float32(step),
+            np.float32(1.0 / step) if step > 0 else np.float32(0.0),
+            self._calib if self._calib is not None else empty)
+
     def _flying_pixels(self, rng: np.random.Generator, depth: np.ndarray, z: np.ndarray,
                        hit: np.ndarray) -> np.ndarray:
         """Give some pixels next to a depth discontinuity of the ideal depth ``z`` a depth
@@ -516,19 +607,11 @@ class TriangulationSensor:
         if rate <= 0:
             return depth
         h, w = self.height, self.width
-        Z = z.reshape(h, w)
-        H = hit.reshape(h, w)
         rel = np.float32(self.params["flying_pixel_jump_rel"])
-        # Jumps between horizontal and vertical neighbours that both have a surface.
-        jh = H[:, 1:] & H[:, :-1] & (np.abs(Z[:, 1:] - Z[:, :-1])
-                                     > rel * np.minimum(Z[:, 1:], Z[:, :-1]))
-        jv = H[1:] & H[:-1] & (np.abs(Z[1:] - Z[:-1]) > rel * np.minimum(Z[1:], Z[:-1]))
-        edge = np.zeros((h, w), dtype=bool)
-        edge[:, 1:] |= jh
-        edge[:, :-1] |= jh
-        edge[1:] |= jv
-        edge[:-1] |= jv
-        idx = np.flatnonzero(edge)
+        if self._fast():
+            idx = np.flatnonzero(kernels.depth_edges(z, hit, h, w, rel))
+        else:
+            idx = self._depth_edges(z, hit, rel)
         if idx.size == 0:
             return depth
         idx = idx[rng.random(idx.size) < rate]
@@ -545,8 +628,25 @@ class TriangulationSensor:
         out[idx] = z[idx] + alpha * (other - z[idx])
         return out
 
-    def _color(self, rng: np.random.Generator, albedo_rgb: np.ndarray,
-               cos_i: np.ndarray) -> np.ndarray:
+    def _depth_edges(self, z: np.ndarray, hit: np.ndarray, rel: np.float32) -> np.ndarray:
+        """Flat indices of pixels next to a jump of the ideal depth (numpy steps)."""
+        h, w = self.height, self.width
+        Z = z.reshape(h, w)
+        H = hit.reshape(h, w)
+        # Jumps between horizontal and vertical neighbours that both have a surface.
+        jh = H[:, 1:] & H[:, :-1] & (np.abs(Z[:, 1:] - Z[:, :-1])
+                                     > rel * np.minimum(Z[:, 1:], Z[:, :-1]))
+        jv = H[1:] & H[:-1] & (np.abs(Z[1:] - Z[:-1]) > rel * np.minimum(Z[1:], Z[:-1]))
+        edge = np.zeros((h, w), dtype=bool)
+        edge[:, 1:] |= jh
+        edge[:, :-1] |= jh
+        edge[1:] |= jv
+        edge[:-1] |= jv
+        return np.flatnonzero(edge)
+
+    def _color(self, rng: np.random.Generator, albedo_rgb: np.ndarray | None,
+               cos_i: np.ndarray, hits: RayHits | None = None,
+               raycaster: SceneRaycaster | None = None) -> np.ndarray:
         """(h, w, 3) uint8 sRGB colour registered to depth (up to the registration offset),
         from the (3, n) sRGB albedo of the hits.
 
@@ -556,19 +656,34 @@ class TriangulationSensor:
         per channel. Per-pixel noise sigma = sqrt(read^2 + shot^2 * shade) (shot noise
         grows as the square root of the light), on 0..1 intensity. Channels are processed
         as rows of a (3, n) array: contiguous loops, ~3x faster than (n, 3) broadcasting.
+
+        With ``albedo_rgb`` None, ``kernels.shade_color`` reads the colour from ``hits`` and
+        ``raycaster`` and does everything after the shading factor in one loop.
         """
         p, h, w = self.params, self.height, self.width
         amb = np.float32(p["color_ambient"])
         gain = np.float32(max(0.0, 1.0 + float(p["color_gain_sigma"]) * rng.standard_normal()))
         shade = np.power(gain * (amb + (1 - amb) * cos_i), np.float32(1 / 2.2))
-        col = albedo_rgb * (np.float32(255.0) * shade)  # (3, n)
         sr, ss = float(p["color_read_noise"]), float(p["color_shot_noise"])
+        dx, dy = p["color_offset_px"]
+        if albedo_rgb is None:  # the compiled loop, from the hits and the scene's colours
+            if dx != int(dx) or dy != int(dy):
+                albedo_rgb = hits.color_planar
+            else:
+                noisy = sr > 0 or ss > 0
+                nb = (np.frombuffer(rng.bytes(3 * h * w), dtype=np.uint8) if noisy
+                      else np.zeros(0, np.uint8))
+                uniform, fc, off = raycaster.color_tables()
+                return kernels.shade_color(
+                    shade, hits.mesh_index, hits.triangle, hits.uv, uniform, fc, off, nb,
+                    _gauss_table(8), np.float32(sr * sr), np.float32(ss * ss), noisy, h, w,
+                    int(dx), int(dy))
+        col = albedo_rgb * (np.float32(255.0) * shade)  # (3, n)
         if sr > 0 or ss > 0:
             sig = np.float32(255.0) * np.sqrt(np.float32(sr * sr) + np.float32(ss * ss) * shade)
             noise = standard_normal(rng, col.shape, bits=8)
             noise *= sig
             col += noise
-        dx, dy = p["color_offset_px"]
         fractional = dx != int(dx) or dy != int(dy)
         if fractional:  # blend before quantising; integer shifts are exact on uint8
             col = _shift_image(col.reshape(3, h, w).transpose(1, 2, 0), dx, dy)

@@ -9,7 +9,8 @@ scoring + reachability of 1,000 candidate poses, and planning one view (classifi
 hypotheses, scoring, reachability) on a 1M-point cloud. CPU time is reported next to wall
 time (the machine is shared).
 
-Run: .venv/bin/python bench/run.py --only nbv
+Run: .venv/bin/python bench/run.py --only nbv (all rows, ~3 min);
+.venv/bin/python bench/bench_nbv.py (only the two speed rows, ~30 s).
 """
 
 from __future__ import annotations
@@ -204,12 +205,10 @@ def _speed_rows() -> list[dict]:
 def _plan_1m_rows() -> list[dict]:
     """One planning step (Alg. 1-5, Eq. 1, §5.6) on a 1M-point analysis cloud: the
     pressure-ulcer recordings (all pixels, not cropped to the volume) of a 2-view run."""
-    from scipy.spatial import cKDTree
-
     from surfcli.nbv import classification as cl
-    from surfcli.nbv.dplanes import DPlaneConfig, find_dplanes
+    from surfcli.nbv.dplanes import DPlaneConfig, dplane_hypotheses, find_dplanes, near_tree
     from surfcli.nbv.hypotheses import estimate_normals, frontier_hypotheses
-    from surfcli.nbv.loop import NbvConfig
+    from surfcli.nbv.loop import NbvConfig, _score_inputs, subsample_frontier
     from surfcli.nbv.planner import plan_next_view
     from surfcli.nbv.scoring import Camera, score_poses
     from surfcli.nbv.voi import camera_looking_along
@@ -235,6 +234,7 @@ def _plan_1m_rows() -> list[dict]:
     reach = _reach(rig)
     cam = Camera.from_sensor(rig.camera.sensor)
     ccfg = cl.ClassifyConfig(min_neighbours=_min_nb(rig, cfg))
+    la0 = os.getloadavg()
     t, cp = time.perf_counter(), time.process_time()
     st = cl.classify_points(cl.PointClasses(), P0, np.ones(len(P0), bool),
                             np.zeros(len(P0), bool), 0, ccfg)
@@ -245,15 +245,17 @@ def _plan_1m_rows() -> list[dict]:
                           (v - f.K[1, 2]) * f.depth_m[v, u] / f.K[1, 1], f.depth_m[v, u]))
     pe = pc @ f.base_T_cam[:3, :3].T + f.base_T_cam[:3, 3]
     planes, _ = find_dplanes(np.column_stack((u, v)), pe, f.base_T_cam[:3, 3],
-                             cKDTree(pts[0]), 1, 0, DPlaneConfig())
-    fi = np.flatnonzero(st.frontier)
+                             near_tree(pts[0], pe, DPlaneConfig().overlap_radius_m), 1, 0,
+                             DPlaneConfig())
+    t_dp = time.perf_counter()
+    n_front = int(st.frontier.sum())
+    fi, w = subsample_frontier(np.flatnonzero(st.frontier), cfg.max_frontier_points, cfg.seed)
     fn = estimate_normals(st.points, st.points[fi], np.tile(f.base_T_cam[:3, 3], (len(fi), 1)))
-    H, _ = frontier_hypotheses(st.points[fi], fn, cfg.d_rec(), cfg.frontier)
-    from surfcli.nbv.dplanes import dplane_hypotheses
-    from surfcli.nbv.loop import _score_inputs
-
+    t_nrm = time.perf_counter()
+    H, _ = frontier_hypotheses(st.points[fi], fn, cfg.d_rec(), cfg.frontier, n_total=n_front)
+    t_h = time.perf_counter()
     H += dplane_hypotheses(planes, cfg.d_rec())
-    inputs = _score_inputs(f.base_T_cam[:3, 3], st.points[fi], fn, planes)
+    inputs = _score_inputs(f.base_T_cam[:3, 3], st.points[fi], fn, planes, w)
     if H:
         s, nv, dd = score_poses(np.stack([h.base_T_cam for h in H]),
                                 np.array([h.size for h in H]), cam=cam, **inputs)
@@ -261,12 +263,30 @@ def _plan_1m_rows() -> list[dict]:
             h.score = float(a)
     plan = plan_next_view(H, np.stack([fr.base_T_cam[:3, 3] for fr in frames]), reach,
                           inputs, cam)
-    wall, cpu = time.perf_counter() - t, time.process_time() - cp
+    t_end = time.perf_counter()
+    wall, cpu = t_end - t, time.process_time() - cp
+    la = os.getloadavg()
     return [{"name": f"nbv plan one view, {len(P0) / 1e6:.2f}M-point cloud",
              "value": round(wall, 2), "unit": "s wall", "target": "<1",
-             "note": f"CPU {cpu:.2f} s; classification {t_cls:.2f} s wall; {len(fi)} frontier, "
-                     f"{len(planes)} DPlanes, {len(H)} hypotheses; "
-                     f"{'a view' if plan.base_T_cam is not None else 'no view'} chosen"}]
+             "note": f"CPU {cpu:.2f} s; wall: Alg. 2 grid density {t_cls:.2f}, Alg. 1 + "
+                     f"DPlanes {t_dp - t - t_cls:.2f}, normals {t_nrm - t_dp:.2f}, Alg. 3 "
+                     f"{t_h - t_nrm:.2f}, Eq. 1 + §5.6 {t_end - t_h:.2f} s; {n_front} frontier "
+                     f"({len(fi)} used, docs/nbv.md Speed), {len(planes)} DPlanes, "
+                     f"{len(H)} hypotheses; "
+                     f"{'a view' if plan.base_T_cam is not None else 'no view'} chosen; "
+                     f"load average {la0[0]:.1f} before, {la[0]:.1f} after"}]
+
+
+def main() -> int:
+    """``python bench/bench_nbv.py``: only the two speed rows (seconds, not minutes)."""
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    for row in _speed_rows() + _plan_1m_rows():
+        print(json.dumps(row))
+    return 0
 
 
 def run() -> list[dict]:
@@ -284,3 +304,7 @@ def run() -> list[dict]:
                  "note": f"CPU {time.process_time() - c0:.0f} s; load average "
                          f"{la[0]:.1f} / {la[1]:.1f} / {la[2]:.1f} (2 cores)"})
     return rows
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -4,6 +4,10 @@ outlier and frontier points by surface density (Algorithm 2), kept across cycles
 Classes: ``CORE`` (>= ``min_neighbours`` points within ``radius_m``), ``OUTLIER`` (fewer),
 ``FRONTIER`` (core points with an outlier in their neighbourhood, re-found every cycle),
 ``EDGE`` (a depth jump above 15 mm to one of the 8 neighbouring pixels).
+
+Alg. 2's neighbours are counted on a cell grid by default (``DensityGrid``: vectorised, 20-50x
+faster than a tree query per point on 1M points; ``ClassifyConfig.density = 'kdtree'``
+counts the exact ball).
 """
 
 from __future__ import annotations
@@ -11,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from surfcli.nbv._blas import one_blas_thread
 
 CORE, OUTLIER, FRONTIER, EDGE = 0, 1, 2, 3
 CLASS_NAMES = {CORE: "core", OUTLIER: "outlier", FRONTIER: "frontier", EDGE: "edge"}
@@ -34,6 +40,15 @@ class ClassifyConfig:
     min_neighbours: int = 60
     """Alg. 2 n_thr: points required within ``radius_m`` (60, §5.4), at the PhoXi M's full
     resolution (2064 x 1544). ``scaled_min_neighbours`` adapts it to other samplings."""
+    density: str = "grid"
+    """How Alg. 2 counts the points within r: ``grid`` (``DensityGrid``: cells of
+    r / ``cells_per_radius``, the ball replaced by the cells whose centres lie within r of
+    the point's cell centre; vectorised, ~0.3 s for 1M points) or ``kdtree`` (the exact
+    ball, a bounded k-NN query per point, ~6 s for 1M points on 2 cores). docs/nbv.md
+    (Speed) gives how far the two agree."""
+    cells_per_radius: int = 2
+    """Grid cells per r (2: 1 mm cells for r = 2 mm; the 33-cell digital ball has a volume
+    of 33 mm^3, the ball 33.5 mm^3)."""
 
 
 def scaled_min_neighbours(n_paper: int, f_px: float, distance_m: float,
@@ -126,7 +141,6 @@ class PointClasses:
     in_voi: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     label: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))
     frontier: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-
     def classes(self) -> np.ndarray:
         """(n,) int8 with ``FRONTIER`` applied over ``label``."""
         c = self.label.copy()
@@ -145,6 +159,199 @@ class PointClasses:
                 self.points[m] = self.points[m] @ T[:3, :3].T + T[:3, 3]
 
 
+class DensityGrid:
+    """Alg. 2's neighbour counts on a cell grid, vectorised (no tree, no per-point query).
+
+    The points are binned into cubic cells of side ``h = radius / R`` (R =
+    ``cells_per_radius``); the ball of radius r about a point is replaced by the *digital
+    ball*: the cells whose centres lie within r (R cells) of the centre of the point's own
+    cell (33 cells for R = 2). Every point of a cell gets the same count. A counted point
+    lies within r + sqrt(3) h of the point, and every point within r - sqrt(3) h is counted;
+    docs/nbv.md (Speed) gives how often the classes agree with the exact ball's.
+
+    Layout: cells are grouped in blocks of R x R x R (a block is r wide), so the digital
+    ball of any cell lies inside the 3 x 3 x 3 blocks around its own. Blocks are numbered
+    through a dense table over the bounding box (or, for a huge box, a sorted key array
+    and binary searches); each block keeps the indices of its 27 neighbours; the ball sums
+    of all R^3 cells of a block are one product of its (27 R^3)-vector of neighbourhood
+    cell counts with a fixed 0/1 matrix.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    radius : float
+        r (m).
+    cells_per_radius : int
+        R.
+    max_dense_blocks : int
+        Up to this many blocks (of r) in the bounding box, blocks are numbered through a
+        dense table (5 bytes a block: 42 MB for 8.4M blocks, e.g. a 0.69 x 0.66 x 0.12 m
+        box at r = 2 mm is 6.9M); beyond it through a sort of the block keys. Both give the
+        same blocks and counts.
+    """
+
+    def __init__(self, points: np.ndarray, radius: float, cells_per_radius: int = 2,
+                 max_dense_blocks: int = 1 << 23):
+        P = np.asarray(points, np.float64).reshape(-1, 3)
+        R = int(max(1, cells_per_radius))
+        self.n, self.R, self.R3, self.radius = len(P), R, R ** 3, float(radius)
+        self.h = float(radius) / R
+        self._W = _ball_weights(R)
+        self._lut_j, self._lut_t = _ball_lut(R)
+        if self.n == 0:
+            self.keys = np.zeros(0, np.int64)
+            self.block, self.cell = np.zeros(0, np.int64), np.zeros(0, np.int64)
+            self.nb = np.zeros((0, 27), np.int64)
+            return
+        # per-column reductions (a strided (n, 3) reduction is ~10x slower)
+        lo = np.array([P[:, a].min() for a in range(3)])
+        span = np.array([P[:, a].max() for a in range(3)]) - lo
+        if np.any(span / self.h >= 2 ** 30):
+            raise ValueError("point cloud too large for the density grid")
+        I = ((P - lo) * (1.0 / self.h)).astype(np.int32)  # cell indices >= 0
+        if R & (R - 1) == 0:                              # a power of two: shifts
+            B = I >> (R.bit_length() - 1)
+            sub = I & (R - 1)
+        else:
+            B = I // R
+            sub = I - B * R
+        B += 1                                            # neighbours at -1 stay >= 0
+        dims = np.array([int(B[:, a].max()) + 2 for a in range(3)], np.int64)
+        if float(np.prod(dims.astype(np.float64))) >= 2.0 ** 62:
+            raise ValueError("point cloud too large for the density grid")
+        key = (B[:, 0].astype(np.int64) * dims[1] + B[:, 1]) * dims[2] + B[:, 2]
+        self.cell = ((sub[:, 0] * R + sub[:, 1]) * R + sub[:, 2]).astype(np.int64)
+        nblk = int(np.prod(dims))
+        if nblk <= max_dense_blocks:
+            # dense block table over the bounding box: no sort
+            occ = np.zeros(nblk, bool)
+            occ[key] = True
+            self.keys = np.flatnonzero(occ)               # (M,) sorted block keys
+            ids = np.empty(nblk, np.int32)
+            ids[self.keys] = np.arange(len(self.keys), dtype=np.int32)
+            self.block = ids[key].astype(np.int64)        # (n,) block of each point
+            M = len(self.keys)
+            self.nb = np.empty((M, 27), np.int32)         # (M, 27); M = no block there
+            for j, (dx, dy, dz) in enumerate(_OFFSETS):
+                q = self.keys + ((dx * dims[1] + dy) * dims[2] + dz)
+                self.nb[:, j] = np.where(occ[q], ids[q], np.int32(M))
+            return
+        ibits = max(1, int(self.n - 1).bit_length())
+        if float(nblk) < 2.0 ** (62 - ibits):
+            # sort (key, index) packed in one int64: a plain sort, ~2x faster than argsort
+            packed = np.sort((key << ibits) | np.arange(self.n, dtype=np.int64))
+            order = packed & ((1 << ibits) - 1)
+            ks = packed >> ibits
+        else:
+            order = np.argsort(key, kind="stable")
+            ks = key[order]
+        first = np.empty(self.n, bool)
+        first[0] = True
+        np.not_equal(ks[1:], ks[:-1], out=first[1:])
+        self.keys = ks[first]                             # (M,) sorted block keys
+        block = np.empty(self.n, np.int64)
+        block[order] = np.cumsum(first) - 1
+        self.block = block                                # (n,) block of each point
+        self.nb = self._neighbour_blocks(dims)            # (M, 27); M = no block there
+
+    @property
+    def n_blocks(self) -> int:
+        return len(self.keys)
+
+    def _neighbour_blocks(self, dims: np.ndarray) -> np.ndarray:
+        """(M, 27) indices of the 27 blocks around each block (M where there is none), in
+        the order of ``_OFFSETS``: one binary search per (dx, dy) column for key - 1; then
+        key - 1, key and key + 1 can only be among the next three sorted entries."""
+        K = self.keys
+        M = len(K)
+        Kx = np.append(K, -1)                             # sentinel, never a key
+        nb = np.full((M, 27), M, np.int64)
+        j = 0
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                q = K + (dx * dims[1] + dy) * dims[2]
+                i = np.searchsorted(K, q - 1)
+                for dz in (-1, 0, 1):
+                    want = q + dz
+                    hit = nb[:, j]
+                    for s in range(dz + 2):               # want is in i .. i + dz + 1
+                        ii = np.minimum(i + s, M)
+                        m = Kx[ii] == want
+                        hit[m] = ii[m]
+                    j += 1
+        return nb
+
+    def cell_counts(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """(M + 1, R^3) float32 point counts per cell (only the points in ``mask`` (n,)
+        bool); the last block row is zero (the missing neighbour). Exact below 2^24."""
+        idx = self.block * self.R3 + self.cell
+        if mask is not None:
+            idx = idx[mask]
+        c = np.bincount(idx, minlength=(self.n_blocks + 1) * self.R3)
+        return c.astype(np.float32).reshape(-1, self.R3)
+
+    @one_blas_thread()
+    def ball_sums(self, C: np.ndarray, chunk: int = 4096) -> np.ndarray:
+        """(M, R^3): for every cell, the sum of the cell counts ``C`` (``cell_counts``) over
+        its digital ball: each block's gathered (27 R^3) neighbourhood times the
+        (27 R^3, R^3) 0/1 ball matrix, in chunks of blocks so that the gathered
+        neighbourhoods stay in cache."""
+        W = self._W.astype(C.dtype)
+        M = self.n_blocks
+        out = np.empty((M, self.R3), C.dtype)
+        for s in range(0, M, chunk):
+            X = C[self.nb[s:s + chunk]].reshape(-1, 27 * self.R3)
+            out[s:s + chunk] = X @ W
+        return out
+
+    def counts(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """(n,) int64: the points (of ``mask``, default all) in each point's digital ball,
+        the point itself included."""
+        S = self.ball_sums(self.cell_counts(mask))
+        return np.rint(S[self.block, self.cell]).astype(np.int64)
+
+    def any_near(self, flag: np.ndarray, query: np.ndarray) -> np.ndarray:
+        """(m,) bool for the points ``query`` (indices): does a point with ``flag`` (n,)
+        bool lie in their digital ball? The ball is symmetric, so this marks the digital
+        balls of the flagged cells (few: outliers) and looks the query cells up."""
+        query = np.asarray(query, np.int64)
+        if len(query) == 0 or not np.any(flag):
+            return np.zeros(len(query), bool)
+        fc = np.unique(self.block[flag] * self.R3 + self.cell[flag])
+        fb, fs = fc // self.R3, fc % self.R3
+        mark = np.zeros((self.n_blocks + 1) * self.R3, bool)
+        for o in range(self._lut_j.shape[1]):
+            mark[self.nb[fb, self._lut_j[fs, o]] * self.R3 + self._lut_t[fs, o]] = True
+        return mark[self.block[query] * self.R3 + self.cell[query]]
+
+
+_OFFSETS = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
+
+
+def _ball_lut(R: int) -> tuple[np.ndarray, np.ndarray]:
+    """(R^3, b) neighbour block (index into ``_OFFSETS``) and cell of the b cells of the
+    digital ball of each cell s of a block (b = 33 for R = 2)."""
+    o = np.array([(x, y, z) for x in range(-R, R + 1) for y in range(-R, R + 1)
+                  for z in range(-R, R + 1) if x * x + y * y + z * z <= R * R])
+    sc = np.array([(x, y, z) for x in range(R) for y in range(R) for z in range(R)])
+    g = sc[:, None, :] + o[None]                                       # (R^3, b, 3)
+    blk = np.floor_divide(g, R)                                        # -1, 0, 1
+    t = g - blk * R
+    j = ((blk[..., 0] + 1) * 3 + blk[..., 1] + 1) * 3 + blk[..., 2] + 1
+    return j.astype(np.int64), ((t[..., 0] * R + t[..., 1]) * R + t[..., 2]).astype(np.int64)
+
+
+def _ball_weights(R: int) -> np.ndarray:
+    """(27 R^3, R^3) 0/1: cell t of neighbour block j lies in the digital ball of cell s
+    (centre distance <= R cells)."""
+    sc = np.array([(x, y, z) for x in range(R) for y in range(R) for z in range(R)])
+    W = np.zeros((27, R ** 3, R ** 3))
+    for j, o in enumerate(_OFFSETS):
+        d = np.asarray(o) * R + sc[:, None, :] - sc[None, :, :]       # (t, s, 3)
+        W[j] = np.sum(d * d, axis=2) <= R * R
+    return W.reshape(27 * R ** 3, R ** 3)
+
+
 def classify_points(state: PointClasses, new_points: np.ndarray, new_in_voi: np.ndarray,
                     new_edge: np.ndarray, recording: int,
                     config: ClassifyConfig | None = None, tree=None) -> PointClasses:
@@ -161,6 +368,7 @@ def classify_points(state: PointClasses, new_points: np.ndarray, new_in_voi: np.
         Alg. 1 edge points of the new recording (E += DE).
     recording : int
     config : ClassifyConfig
+    tree : scipy cKDTree of all points (old and new), optional (``density = 'kdtree'``).
 
     Notes
     -----
@@ -169,10 +377,13 @@ def classify_points(state: PointClasses, new_points: np.ndarray, new_in_voi: np.
     points stay core; then every core point with an outlier within r becomes frontier (the
     frontier is found anew each cycle, so last cycle's frontier points are core again first).
     An old outlier's count grows with new neighbours; an old core point never turns back.
+    Only the new points and the old outliers are (re)classified; their counts are over the
+    whole cloud (one ``DensityGrid`` per cycle, O(n)), since the new points change the old
+    outliers' counts and a re-alignment moves the old points.
     """
-    from scipy.spatial import cKDTree
-
     cfg = config or ClassifyConfig()
+    if cfg.density not in ("grid", "kdtree"):
+        raise ValueError(f"density must be 'grid' or 'kdtree', got {cfg.density!r}")
     new_points = np.asarray(new_points, np.float64).reshape(-1, 3)
     m = len(new_points)
     n0 = len(state.points)
@@ -182,10 +393,23 @@ def classify_points(state: PointClasses, new_points: np.ndarray, new_in_voi: np.
     state.recording = np.concatenate([state.recording, np.full(m, recording, np.int32)])
     state.in_voi = np.concatenate([state.in_voi, np.asarray(new_in_voi, bool)])
     state.label = np.concatenate([state.label, lab_new])
-    tree = tree or cKDTree(state.points)
     old_out = np.flatnonzero(state.label[:n0] == OUTLIER)
     new_pts = n0 + np.flatnonzero(new_in_voi & ~new_edge)
     P = np.concatenate([new_pts, old_out])
+    if cfg.density == "grid":
+        grid = DensityGrid(state.points, cfg.radius_m, cfg.cells_per_radius)
+        if len(P):
+            # ">= n_thr neighbours within r", the point itself not counted
+            cnt = grid.counts()[P]
+            state.label[P] = np.where(cnt >= cfg.min_neighbours + 1, CORE, OUTLIER)
+        front = np.zeros(len(state.points), bool)
+        core = np.flatnonzero(state.label == CORE)
+        front[core[grid.any_near(state.label == OUTLIER, core)]] = True
+        state.frontier = front
+        return state
+    from scipy.spatial import cKDTree
+
+    tree = tree or cKDTree(state.points)
     if len(P):
         # ">= n_thr neighbours within r" (the point itself not counted) is "the
         # (n_thr + 1)-th nearest point, itself included, lies within r": one bounded k-NN

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from surfcli.nbv.hypotheses import Hypothesis, kmeans, n_clusters
+from surfcli.nbv.hypotheses import Hypothesis, kmeans, n_clusters, points_near
 from surfcli.nbv.voi import camera_looking_along
 
 
@@ -45,6 +45,9 @@ class DPlaneConfig:
     """RANSAC inlier distance (the paper gives none; about the fine voxel)."""
     ransac_iterations: int = 200
     seed: int = 0
+    max_kmeans_points: int | None = 2048
+    """The edge-pixel k-means fits its centres on a seeded subset of at most this many
+    pixels (at least 8 per cluster), then assigns all (``hypotheses.kmeans``); None: all."""
     retire_viewed_deg: float = 45.0
     """An active DPlane is retired once some recording has looked at it from within this
     angle of its normal (inside that view's frustum and range) and Alg. 5 still has not
@@ -151,7 +154,8 @@ def find_dplanes(edge_uv: np.ndarray, edge_points: np.ndarray, camera_position: 
     if n < cfg.min_points:
         return planes, rejected
     _, lab = kmeans(np.asarray(edge_uv, float), n_clusters(n, cfg.min_clusters,
-                                                           cfg.step_clusters), cfg.seed)
+                                                           cfg.step_clusters), cfg.seed,
+                    max_points=cfg.max_kmeans_points)
     cos_perp = np.cos(np.radians(cfg.perpendicular_deg))
     nid = first_id
     for j in range(lab.max() + 1):
@@ -194,6 +198,22 @@ def find_dplanes(edge_uv: np.ndarray, edge_points: np.ndarray, camera_position: 
     return planes, rejected
 
 
+def near_tree(points: np.ndarray, queries: np.ndarray, radius_m: float,
+              max_cells: int = 1 << 22):
+    """A cKDTree of only those ``points`` that can lie within ``radius_m`` of some of the
+    ``queries`` (Alg. 5 asks "a point within r of this edge point?" for a few thousand edge
+    points against all earlier recordings): points in the queries' cells of a coarse grid
+    (cells >= r) or the 26 around them. Any radius query of ``queries`` gives the same
+    answer as on the full tree; building it costs O(n) masks instead of an O(n log n) tree
+    over every point. None when no point is near (``update_overlap`` then flags nothing,
+    as with an empty tree)."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, float).reshape(-1, 3)
+    sel = points_near(P, queries, radius_m, max_cells)
+    return cKDTree(P[sel]) if len(sel) else None
+
+
 def update_overlap(plane: DPlane, tree, radius_m: float) -> None:
     """Algorithm 5: flag each not yet flagged edge point that has a point of ``tree`` within
     ``radius_m`` (CheckIdx = "belongs to the other recordings", encoded by which points the
@@ -201,7 +221,10 @@ def update_overlap(plane: DPlane, tree, radius_m: float) -> None:
     todo = ~plane.overlap_flag
     if not todo.any() or tree is None:
         return
-    d, _ = tree.query(plane.edges[todo], k=1, distance_upper_bound=radius_m, workers=-1)
+    q = plane.edges[todo]
+    # a DPlane has tens to hundreds of edge points: one thread (a pool per call costs more)
+    d, _ = tree.query(q, k=1, distance_upper_bound=radius_m,
+                      workers=-1 if len(q) > 20_000 else 1)
     idx = np.flatnonzero(todo)
     plane.overlap_flag[idx[np.isfinite(d)]] = True
 

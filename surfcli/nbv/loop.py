@@ -24,7 +24,7 @@ from surfcli.errors import NoAnswerError, UnreachableError
 from surfcli.nbv import classification as cl
 from surfcli.nbv.detection import Detection, choose_wound, get_detector
 from surfcli.nbv.dplanes import (DPlane, DPlaneConfig, dplane_hypotheses, find_dplanes,
-                                 invalidate_old, retire_viewed)
+                                 invalidate_old, near_tree, retire_viewed)
 from surfcli.nbv.hypotheses import (FrontierHypothesisConfig, Hypothesis, estimate_normals,
                                     frontier_hypotheses)
 from surfcli.nbv.planner import PlannerConfig, PlanResult, arm_reach, plan_next_view
@@ -98,6 +98,15 @@ class NbvConfig:
     Frontier hypotheses come only from points every view so far saw obliquely. Not in the
     paper (see ``DPlaneConfig.retire_viewed_deg``, the same rule for DPlanes), without which
     the frontier never empties and the loop runs to ``max_views``; 0 disables it."""
+
+    max_frontier_points: int | None = 8192
+    """A cycle with more (unretired) frontier points than this uses a seeded random subset
+    of this many for the normals, the retirement test, Alg. 3 and Eq. 1; N_h and N_v are
+    scaled by |F| / subset (unbiased; N_v's relative standard error at a visible share p is
+    sqrt((1 - p) / (p * 8192)), 1.1 % at p = 0.5) and noc comes from |F|. Not in the paper:
+    bounds the work on large clouds (an uncropped 1M-point cloud has ~60k frontier
+    points); the phantoms' VOI-cropped frontiers have < 1,000, so are used whole. None:
+    always all."""
 
     def d_rec(self) -> float:
         return self.recording_distance_m or OPTIMAL_DISTANCE_M.get(self.sensor, 0.5)
@@ -219,7 +228,8 @@ def _survey_poses(rig, config: NbvConfig) -> np.ndarray:
 def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             on_cycle: Callable[[Cycle], None] | None = None,
             on_step: Callable[[str], None] | None = None) -> NbvResult:
-    """Run the NBV loop on ``rig`` (a ``surfcli.rig.protocols.Rig`` with a ``SimArm``).
+    """Run the NBV loop on ``rig`` (a ``surfcli.rig.protocols.Rig`` with a ``SimArm``, or
+    the hardware arm of ``surfcli.nbv.rigs.build_nbv_hardware``).
 
     Parameters
     ----------
@@ -231,8 +241,6 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         later failure keeps it).
     on_step : progress messages.
     """
-    from scipy.spatial import cKDTree
-
     cfg = config or NbvConfig()
     t_start = time.perf_counter()
     say = on_step or (lambda s: None)
@@ -246,6 +254,9 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
     arm = rig.robot
     reach = arm_reach(arm.model, rig.tool_T_cam, arm.collider, rig.base_T_scene, arm.sensor,
                       q_ref=lambda: arm.true_joints())
+    permitted = getattr(arm, "permitted", None)
+    if permitted is not None:  # hardware (nbv/rigs.py): only views inside the safety envelope
+        reach = permitted(reach)
     res = NbvResult([], [], None, None, np.zeros((0, 4, 4)), "", config=cfg.to_dict())
     recs: list[_Recording] = []
     positions: list[np.ndarray] = []
@@ -372,14 +383,18 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         edge_img = cl.detect_edge_pixels(frame.depth_m, mask, ccfg.edge_threshold_m,
                                          ccfg.edge_gap_px)
         is_edge = edge_img[v, u]
-        old_tree = cKDTree(state.points) if len(state.points) else None
-        new_tree = cKDTree(P[near]) if near.any() else None
+        e_idx = np.flatnonzero(is_edge & inside)
+        # Alg. 5 trees: only the points that can be within r of the edge points asked about
+        # (the same answers as trees over all points)
+        r5 = cfg.dplane.overlap_radius_m
+        old_tree = near_tree(state.points, P[e_idx], r5)
+        old_edges = np.concatenate([p.edges for p in dplanes]) if dplanes else np.zeros((0, 3))
+        new_tree = near_tree(P[near], old_edges, r5)
         state = cl.classify_points(state, P[near], inside[near], is_edge[near], k, ccfg)
         sec["classify"] = time.perf_counter() - t0
         # -- hypotheses (§5.5) ---------------------------------------------------------------
         t0 = time.perf_counter()
         dplanes = invalidate_old(dplanes, new_tree, cfg.dplane)
-        e_idx = np.flatnonzero(is_edge & inside)
         new_planes, rejected = find_dplanes(np.column_stack((u[e_idx], v[e_idx])), P[e_idx],
                                             rec.pose[:3, 3], old_tree, k, next_id, cfg.dplane)
         next_id += len(new_planes) + 1
@@ -391,19 +406,22 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         n_new = len(state.points) - len(retired)
         retired = np.concatenate([retired, np.zeros(n_new, bool)])
         fr = np.flatnonzero(state.frontier & ~retired)
+        fr, f_weight = subsample_frontier(fr, cfg.max_frontier_points, cfg.seed + k)
+        # normals (PCA of the 24 nearest points) toward the recording that saw each point
+        nrm = estimate_normals(state.points, state.points[fr],
+                               all_T[:, :3, 3][state.recording[fr]])
         if cfg.retire_frontier_deg > 0 and len(fr):
-            vp = all_T[:, :3, 3][state.recording[fr]]
-            nrm = estimate_normals(state.points, state.points[fr], vp)
             seen = visible(all_T, state.points[fr], nrm, cam,
                            cfg.retire_frontier_deg).any(axis=0)
             retired[fr[seen]] = True
-        f_idx = np.flatnonzero(state.frontier & ~retired)
-        view_pos = np.stack([r.pose[:3, 3] for r in recs])[state.recording[f_idx]]
+            fr, nrm = fr[~seen], nrm[~seen]
+        f_idx = fr
         f_pts = state.points[f_idx]
-        f_nrm = estimate_normals(state.points, f_pts, view_pos)
-        hyps, _ = frontier_hypotheses(f_pts, f_nrm, d_rec, cfg.frontier)
+        f_nrm = nrm
+        hyps, _ = frontier_hypotheses(f_pts, f_nrm, d_rec, cfg.frontier,
+                                      n_total=int(round(f_weight * len(f_pts))))
         hyps += dplane_hypotheses(dplanes, d_rec)
-        inputs = _score_inputs(rec.pose[:3, 3], f_pts, f_nrm, dplanes)
+        inputs = _score_inputs(rec.pose[:3, 3], f_pts, f_nrm, dplanes, f_weight)
         last_inputs = inputs
         if hyps:
             T = np.stack([h.base_T_cam for h in hyps])
@@ -484,9 +502,21 @@ def refine_in_voi(recs: list[_Recording], voi: OrientedBox, cfg: NbvConfig) -> d
     return {"recordings": out}
 
 
-def _score_inputs(prev, f_pts, f_nrm, dplanes) -> dict:
+def subsample_frontier(idx: np.ndarray, cap: int | None, seed: int
+                       ) -> tuple[np.ndarray, float]:
+    """(subset, weight): ``idx`` itself and 1.0 when it has at most ``cap`` entries, else a
+    seeded random subset of ``cap`` (sorted) and len(idx) / cap
+    (``NbvConfig.max_frontier_points``)."""
+    idx = np.asarray(idx, np.int64)
+    if cap is None or len(idx) <= cap:
+        return idx, 1.0
+    sub = np.sort(np.random.default_rng(seed).choice(idx, int(cap), replace=False))
+    return sub, len(idx) / len(sub)
+
+
+def _score_inputs(prev, f_pts, f_nrm, dplanes, f_weight: float = 1.0) -> dict:
     z3 = np.zeros((0, 3))
-    return {"previous_position": np.asarray(prev, float),
+    return {"previous_position": np.asarray(prev, float), "frontier_weight": float(f_weight),
             "frontier_points": z3 if f_pts is None else f_pts,
             "frontier_normals": z3 if f_nrm is None else f_nrm,
             "dplane_centres": np.array([p.centre for p in dplanes]).reshape(-1, 3),

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfcli.nbv._blas import one_blas_thread
+
 
 @dataclass
 class ScoreConfig:
@@ -66,6 +68,7 @@ class Camera:
                    float(sensor.min_range), float(sensor.max_range))
 
 
+@one_blas_thread()
 def visible(base_T_cam: np.ndarray, points: np.ndarray, normals: np.ndarray, cam: Camera,
             max_incidence_deg: float = 70.0) -> np.ndarray:
     """(h, n) bool: point j visible from pose i (frustum and normal angle), vectorised.
@@ -93,8 +96,12 @@ def visible(base_T_cam: np.ndarray, points: np.ndarray, normals: np.ndarray, cam
     c0 = P.mean(axis=0)
     P0, t0 = P - c0, t - c0
     Rt = np.einsum("hji,hj->hi", R, t0).astype(np.float32)   # (h, 3): R^T t
-    # (n, h) orientation throughout: the GEMM outputs are C-contiguous that way
-    x, y, z = [(P0 @ R[:, :, a].T).astype(np.float32) - Rt[None, :, a] for a in range(3)]
+    # (n, h) orientation throughout: the GEMM outputs are C-contiguous that way; float32
+    # products (centred coordinates < 1 m: errors ~0.1 um)
+    P32, R32 = P0.astype(np.float32), R.astype(np.float32)
+    x, y, z = [P32 @ R32[:, :, a].T for a in range(3)]
+    for a, v in enumerate((x, y, z)):
+        v -= Rt[None, :, a]
     # inside the image: 0 <= fx x / z + cx < w  <=>  (-cx / fx) z <= x < ((w - cx) / fx) z
     # (z > 0 from the range test; no division)
     fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
@@ -104,18 +111,28 @@ def visible(base_T_cam: np.ndarray, points: np.ndarray, normals: np.ndarray, cam
     # facing: the normal against the ray from the camera, |angle| < max_incidence:
     # (p - t) . n < -cos(max) |p - t|, with |p - t| = |p_cam| (rotations keep lengths)
     pn = np.einsum("nk,nk->n", P0, N).astype(np.float32)     # (n,)
-    dot = pn[:, None] - (N @ t0.T).astype(np.float32)       # (n, h)
+    dot = (N @ t0.T).astype(np.float32)                     # (n, h)
+    np.subtract(pn[:, None], dot, out=dot)
     c = np.float32(np.cos(np.radians(max_incidence_deg)))
     inside &= dot < 0
-    inside &= dot * dot > (c * c) * (x * x + y * y + z * z)
+    x *= x
+    y *= y
+    z *= z
+    x += y
+    x += z
+    x *= c * c
+    dot *= dot
+    inside &= dot > x
     return inside.T
 
 
+@one_blas_thread()
 def score_poses(base_T_cam: np.ndarray, sizes: np.ndarray, previous_position: np.ndarray,
                 frontier_points: np.ndarray, frontier_normals: np.ndarray,
                 dplane_centres: np.ndarray, dplane_normals: np.ndarray,
                 dplane_sizes: np.ndarray, cam: Camera, config: ScoreConfig | None = None,
-                chunk: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                chunk: int = 256, frontier_weight: float = 1.0
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eq. 1 for many poses.
 
     Parameters
@@ -128,6 +145,10 @@ def score_poses(base_T_cam: np.ndarray, sizes: np.ndarray, previous_position: np
     dplane_centres, dplane_normals : (m, 3) float
     dplane_sizes : (m,) int
         Edge points per DPlane (a visible DPlane adds this many to N_v).
+    frontier_weight : float
+        Frontier points each given point stands for (|F| / subset when the caller passes a
+        random subset of a large frontier, ``NbvConfig.max_frontier_points``); N_v counts
+        visible frontier points times this, rounded.
 
     Returns
     -------
@@ -136,12 +157,15 @@ def score_poses(base_T_cam: np.ndarray, sizes: np.ndarray, previous_position: np
     c = config or ScoreConfig()
     T = np.asarray(base_T_cam, float).reshape(-1, 4, 4)
     h = len(T)
+    fp = np.asarray(frontier_points, float).reshape(-1, 3)
+    fn = np.asarray(frontier_normals, float).reshape(-1, 3)
+    w = float(frontier_weight)
     nv = np.zeros(h, np.int64)
     for s in range(0, h, chunk):  # bounded memory: chunk x n visibility matrix
         Ts = T[s:s + chunk]
-        if len(frontier_points):
-            nv[s:s + chunk] += visible(Ts, frontier_points, frontier_normals, cam,
-                                       c.max_incidence_deg).sum(axis=1)
+        if len(fp):
+            k = visible(Ts, fp, fn, cam, c.max_incidence_deg).sum(axis=1)
+            nv[s:s + chunk] += k if w == 1.0 else np.rint(w * k).astype(np.int64)
         if len(dplane_centres):
             vis = visible(Ts, dplane_centres, dplane_normals, cam, c.max_incidence_deg)
             nv[s:s + chunk] += vis.astype(np.int64) @ np.asarray(dplane_sizes, np.int64)

@@ -9,9 +9,11 @@ from surfcli.cli.options import json_option
 
 @click.command("optimize")
 @click.argument("run_dir", type=click.Path(file_okay=False))
-@click.option("--rig", "rig_name", type=click.Choice(["sim", "replay"]), default="sim",
-              show_default=True, help="sim: ray-cast the sensor over --scene; replay: serve "
-                                      "each pose from the nearest frame of --from.")
+@click.option("--rig", "rig_name", type=click.Choice(["sim", "replay", "hardware"]),
+              default="sim", show_default=True,
+              help="sim: ray-cast the sensor over --scene; replay: serve each pose from the "
+                   "nearest frame of --from; hardware: move the UR arm and record with the "
+                   "camera of --rig-file (a dry run without --execute; docs/hardware.md).")
 @click.option("--scene", "scene_dir", type=click.Path(file_okay=False), default=None,
               help="Scene folder (required with --rig sim; also used for the arm's collision check).")
 @click.option("--from", "replay_from", type=click.Path(file_okay=False), default=None,
@@ -22,7 +24,8 @@ from surfcli.cli.options import json_option
 @click.option("--robot", default="ur3e", show_default=True,
               help="Robot model for the reachability check (ur3e, ur5e, ur10e) or free.")
 @click.option("--rig-file", type=click.Path(dir_okay=False), default=None,
-              help="Rig file (robot placement, hand-eye) for the reachability check.")
+              help="Rig file (robot placement, hand-eye) for the reachability check; with "
+                   "--rig hardware it must have 'hardware' and 'envelope' blocks.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--epochs", type=int, default=7, show_default=True, help="CEM N_epochs (§III-G).")
 @click.option("--agents", type=int, default=10, show_default=True, help="CEM N_agents.")
@@ -36,11 +39,15 @@ from surfcli.cli.options import json_option
 @click.option("--step", "step_m", type=float, default=0.02, show_default=True,
               help="Spacing of the sweep's poses along the path, m.")
 @click.option("--workers", type=int, default=2, show_default=True,
-              help="Parallel processes for the agents.")
+              help="Parallel processes for the agents (1 on the hardware rig: one arm).")
+@click.option("--execute", is_flag=True,
+              help="hardware: move the arm and record every sweep. Without it a hardware "
+                   "optimize is a dry run: it plans and checks the first round's sweeps "
+                   "against the safety envelope, prints them and sends nothing.")
 @json_option
 def optimize(run_dir, rig_name, scene_dir, replay_from, optimizer, robot, rig_file, seed,
              epochs, agents, n_best, budget, height_range, heights, step_m, workers,
-             as_json) -> None:
+             execute, as_json) -> None:
     """Optimise the sweep's height profile (Eq. 6) by scan → composite → cluster → score.
 
     Reads RUN_DIR/localize/localize.json (run 'surfcli localize' first). Writes
@@ -54,6 +61,13 @@ def optimize(run_dir, rig_name, scene_dir, replay_from, optimizer, robot, rig_fi
       surfcli optimize runs/a --scene scenes/leg
       surfcli optimize runs/a --scene scenes/leg --optimizer bo --json | jq .best.score
       surfcli optimize runs/a --scene scenes/cyl --optimizer constant --robot free
+      surfcli optimize runs/b --rig hardware --rig-file rig.json     # dry run, sends nothing
+      surfcli optimize runs/b --rig hardware --rig-file rig.json --execute
+
+    On the hardware rig the agents run one after another on the one arm; every sweep is
+    checked against the rig file's envelope before it starts (a refused sweep is skipped,
+    status 'refused'; a round with every sweep refused is exit 3) and its frames are kept
+    in RUN_DIR/captures/optimize_r<round>_a<agent>/.
     """
     import csv
     import io
@@ -78,6 +92,20 @@ def optimize(run_dir, rig_name, scene_dir, replay_from, optimizer, robot, rig_fi
         except ValueError:
             raise InputError(f"{what} must be comma-separated numbers, got {text!r}") from None
 
+    hw_rig = None
+    bo_batch = max(1, workers)  # BO's batch follows --workers, also on hardware (same draws)
+    if rig_name == "hardware":
+        from surfcli.rig.hardware import load_hardware_rig_file
+
+        # exit 2 without envelope or hardware block, before anything connects
+        hw_rig = load_hardware_rig_file(rig_file)
+        robot = hw_rig.robot
+        if workers != 1:
+            console.info(f"optimize --rig hardware: --workers {workers} -> 1 (one arm; the "
+                         "agents' sweeps run one after another)")
+        workers = 1
+    elif execute:
+        raise InputError("--execute goes with --rig hardware")
     run = RunDir(run_dir).require()
     loc_path = run.stage_dir("localize") / "localize.json"
     if not loc_path.exists():
@@ -94,9 +122,14 @@ def optimize(run_dir, rig_name, scene_dir, replay_from, optimizer, robot, rig_fi
             raise InputError("--height-range takes LO,HI")
     config = OptimizeConfig(optimizer=optimizer, seed=seed,
                             cem=CEMConfig(n_agents=agents, n_best=n_best, n_epochs=epochs),
-                            bo=BOConfig(budget=budget, batch=max(1, workers)),
+                            bo=BOConfig(budget=budget, batch=bo_batch),
                             constant_heights_m=floats(heights, "--heights") if heights else None,
                             height_range_m=hr, step_m=step_m, robot=robot, workers=workers)
+    if hw_rig is not None:
+        from surfcli.rig.sim.sensors import sensor_data
+
+        if hw_rig.sensor in sensor_data()["sensors"]:  # its minimum range: the height range
+            config.sensor = hw_rig.sensor
     if rig_name == "sim" and not scene_dir:
         raise InputError("--rig sim needs --scene DIR")
     if rig_name == "replay" and not replay_from:
@@ -148,6 +181,12 @@ def optimize(run_dir, rig_name, scene_dir, replay_from, optimizer, robot, rig_fi
                                        f"above the subject ({why})",
                                        hint="choose a reachable --height-range or --rig-file")
     config.height_range_m = task.height_range_m
+    hw = None
+    if hw_rig is not None:
+        hw = _hardware_sweeps(run, task, config, reacher, loc_path, base_T_scene, rig_file,
+                              execute, as_json)
+        if hw is None:  # the dry run: printed, nothing sent or written
+            return
     out = run.stage_dir("optimize")
     out.mkdir(parents=True, exist_ok=True)
     hist = out / "history.csv"
@@ -164,6 +203,8 @@ def optimize(run_dir, rig_name, scene_dir, replay_from, optimizer, robot, rig_fi
 
     body_cfg = {**config.to_dict(), "rig": rig_name, "scene": scene_dir, "from": replay_from,
                 "task": {k: v for k, v in task.__dict__.items()}}
+    if hw is not None:
+        body_cfg.update(rig_file=str(rig_file), execute=True)
     with run.record("optimize", body_cfg, seed=seed) as rec:
         rec.input(loc_path)
         console.info(f"optimize ({optimizer}): sweep {math.dist(start[:2], end[:2]):.3f} m, "
@@ -175,10 +216,27 @@ def optimize(run_dir, rig_name, scene_dir, replay_from, optimizer, robot, rig_fi
                 bar.update(description=f"{'epoch' if optimizer == 'cem' else 'round'} {r}: "
                                        f"{k} agents")
             try:
-                result = optimize_sweep(task, config, reacher, on_row=on_row, on_round=on_round)
+                if hw is None:
+                    result = optimize_sweep(task, config, reacher, on_row=on_row,
+                                            on_round=on_round)
+                else:  # SIGINT/SIGTERM and any failure after a move send the stop program
+                    with hw.rig.robot.session():
+                        result = optimize_sweep(task, config, reacher, on_row=on_row,
+                                                on_round=on_round, runner=hw)
+            except BaseException as exc:
+                partial = getattr(exc, "partial_capture", None)
+                if partial is not None:  # hardware: the frames recorded so far are kept
+                    console.warn(f"optimize stopped in the sweep of {partial.name} after "
+                                 f"{partial.frames} frames; kept in {partial.path} "
+                                 "(trajectory.json: complete false)")
+                    for f in partial.files:
+                        rec.output(f)
+                raise
             finally:
                 if lines:
                     rec.output(hist)
+                if hw is not None:
+                    _close_hardware(hw, run, rec)
         from surfcli.report.optimize_figure import write_reconstructions, write_score_curve
 
         plan = result.best_plan
@@ -201,6 +259,8 @@ def optimize(run_dir, rig_name, scene_dir, replay_from, optimizer, robot, rig_fi
             rec.output(f)
         rec.results.update({"best_score": result.best["score"], "sweeps": result.sweeps,
                             "robot_minutes": result.robot_minutes})
+        if hw is not None:
+            rec.results["captures"] = [c.name for c in hw.captures]
     if as_json:
         console.emit_json({**summary, "files": {run.rel(f): str(f) for f in files + [hist]}})
     else:
@@ -212,3 +272,106 @@ def optimize(run_dir, rig_name, scene_dir, replay_from, optimizer, robot, rig_fi
         ("metrics 1/2/3", f"{b['metric1']:.3f} / {b['metric2']:.3f} / {b['metric3']:.3f}"),
         ("best heights", f"{b['height_min_m']:.3f}-{b['height_max_m']:.3f} m above the top"),
         ("converged (§IV-B)", summary["converged_at_epoch"]), ("folder", out)])
+
+
+def _hardware_sweeps(run, task, config, reacher, loc_path, base_T_scene, rig_file, execute,
+                     as_json):
+    """The hardware rig's sweeps (``rus.optimize.HardwareSweeps``), or ``None`` after a dry
+    run. Both plan the first round and check it against the envelope first; a round that the
+    envelope refuses entirely is exit 3 before anything is sent or the camera is opened."""
+    from surfcli import console
+    from surfcli.errors import SafetyError
+    from surfcli.rig.capture import CaptureConfig
+    from surfcli.rig.registry import RIGS
+    from surfcli.rus.optimize import HardwareSweeps, plan_first_round
+
+    cap = CaptureConfig(rig="hardware", sensor=config.sensor, robot=None, seed=config.seed,
+                        execute=execute)
+    surface = _patient_surface(run, loc_path, base_T_scene, reacher.base_T_scene)
+    rig, _ = RIGS["hardware"](cap, rig_file=rig_file, execute=execute, surface_points=surface,
+                              camera=False)
+    try:
+        cap.settle_s = rig.robot.hw.settle_s
+        sweeps = HardwareSweeps(rig, run, task, 0.0, cap)
+        plan = plan_first_round(task, config, reacher, sweeps)
+        if surface is None:
+            console.warn("no localize subject.ply: the clearance from the patient is not "
+                         "checked (only the workspace box, the joint limits and the "
+                         "controller's own limits); the near-patient speed limits apply to "
+                         "every move")
+        if not execute:
+            _print_dry_run(plan, as_json)
+        if plan["permitted"] == 0:
+            first = next((r["message"] for r in plan["per_sweep"] if r["status"] != "ok"), "")
+            raise SafetyError(f"optimize: no sweep of round 0 is permitted ({plan['refused']} "
+                              f"refused by the safety envelope, {plan['unreachable']} "
+                              f"unreachable); first: {first}",
+                              hint="nothing was sent; change --height-range or the rig "
+                                   "file's envelope")
+        if not execute:
+            rig.robot.close()
+            return None
+        from surfcli.rig.hardware import attach_camera
+
+        sweeps.depth_scale = attach_camera(rig)
+        console.info(f"optimize --rig hardware: round 0 plans {plan['permitted']} of "
+                     f"{plan['sweeps']} sweeps ({plan['robot_minutes_round_0']:.1f} robot min);"
+                     f" frames go to captures/optimize_r<round>_a<agent>/")
+        return sweeps
+    except BaseException:
+        rig.robot.close()
+        raise
+
+
+def _patient_surface(run, loc_path, loc_base_T_scene, hw_base_T_scene):
+    """localize's subject cloud (the base frame of its capture) in the hardware rig's base
+    frame, for the envelope's clearance check; ``None`` if localize wrote none."""
+    import numpy as np
+
+    from surfcli.runs.clouds import read_cloud
+
+    path = loc_path.parent / "subject.ply"
+    if not path.exists():
+        return None
+    pts = read_cloud(path, min_points=10).points
+    T = np.asarray(hw_base_T_scene, float) @ np.linalg.inv(loc_base_T_scene)
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def _print_dry_run(plan, as_json) -> None:
+    from surfcli import console
+
+    if as_json:
+        console.emit_json(plan)
+    else:
+        for r in plan["per_sweep"]:
+            extra = ""
+            if r["status"] == "ok":
+                extra = (f", {r['robot_s']:.1f} s, {r['near_patient_moves']} near-patient "
+                         f"moves, max {r['max_speed_m_s']:g} m/s" +
+                         ("" if r["min_clearance_m"] is None else
+                          f", min clearance {r['min_clearance_m']:.3f} m"))
+            console.emit(f"agent {r['agent']}: {r['status']}, {r['frames']} frames, heights "
+                         f"{r['h_min']:.3f}-{r['h_max']:.3f} m" + extra +
+                         (f": {r['message']}" if r["message"] else ""))
+            for c in r.get("commands", []):
+                console.emit("  " + c)
+    keys = ("sweeps", "permitted", "refused", "unreachable", "frames", "robot_minutes_round_0",
+            "rounds_planned", "robot_minutes_estimate", "robot_host", "sent")
+    console.table("optimize: dry run of round 0 (nothing sent; later rounds depend on the "
+                  "scores; add --execute to move)", [(k, plan[k]) for k in keys])
+
+
+def _close_hardware(hw, run, rec) -> None:
+    """Stop talking to the arm and the camera; record the sweeps' capture folders and the
+    rig (``rig/rig.json``) as the command's outputs."""
+    from surfcli.runs.jsonio import write_json
+
+    hw.rig.robot.close()
+    close = getattr(hw.rig.camera, "close", None)
+    if close is not None:
+        close()
+    for c in hw.captures:
+        for f in c.files:
+            rec.output(f)
+    rec.output(write_json(run.rig_dir / "rig.json", "rig", 1, hw.rig.describe()))

@@ -10,7 +10,10 @@ grid) proposes the coefficients a0..a4.
 
 Agents are independent; in simulation they run in a process pool. Each agent's sensor seed is
 ``SeedSequence([seed, round, agent])`` and the optimisers draw from ``(seed, round)``, so the
-history does not depend on scheduling or on the number of workers.
+history does not depend on scheduling or on the number of workers. On the hardware rig
+(``HardwareSweeps``, issue 11) there is one arm: the agents run one after another in the
+calling process, each sweep checked against the rig file's safety envelope, recorded into
+``captures/optimize_r{round}_a{agent}/`` and processed by the same ``score_frames``.
 
 Robot time of a sweep (issue 7 item 3): path length / ``speed_m_s`` plus
 ``frames × (settle_s + capture_s)``. The paper reports 2.5 min per epoch of 10 sweeps.
@@ -27,12 +30,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from surfcli.errors import InputError, NoAnswerError, UnreachableError
+from surfcli.errors import InputError, NoAnswerError, SafetyError, UnreachableError
 from surfcli.rus.cem import CEM, CEMConfig
 from surfcli.rus.optimizer_bo import BayesOpt, BOConfig, ConstantGrid
 from surfcli.rus.sweep_trajectory import PAPER_HEIGHT_RANGE_M, SweepPlan, plan_sweep
 
 OPTIMIZERS = ("cem", "bo", "constant")
+NOT_RUN = ("unreachable", "refused")
+"""Statuses of agents that were never swept: unreachable on the robot model, refused by the
+hardware rig's safety envelope."""
 PAPER_SPAN_M = PAPER_HEIGHT_RANGE_M[1] - PAPER_HEIGHT_RANGE_M[0]
 
 
@@ -226,19 +232,13 @@ def process_frames(frames, task: SweepTask) -> tuple[Any, np.ndarray, dict[str, 
                          "n_subject": int(mask.sum())}
 
 
-def evaluate_agent(task: SweepTask, coeffs: np.ndarray, seed: int) -> dict[str, Any]:
-    """Run and score one sweep; never raises for a failed sweep (status says why)."""
-    t0 = time.perf_counter()
-    plan = plan_sweep(coeffs, task.start_xy, task.end_xy, task.z_ref_m, task.step_m,
-                      task.height_range_m)
+def score_frames(frames, task: SweepTask, seed: int) -> dict[str, Any]:
+    """Composite, cluster and score captured ``frames`` (poses in the scene frame, as the
+    simulated rig gives them); never raises for a failed sweep (status says why). Sets
+    ``process_s``."""
+    t1 = time.perf_counter()
     out: dict[str, Any] = {"status": "ok"}
     try:
-        rig = _rig(task, seed)
-        frames = []
-        for i, pose in enumerate(plan.scene_T_cam):
-            rig.move_camera(pose)
-            frames.append(rig.capture(index=i, timestamp=0.0))
-        t1 = time.perf_counter()
         cloud, mask, metrics = process_frames(frames, task)
         out.update(metrics)
         sub = cloud.points[mask]
@@ -251,10 +251,38 @@ def evaluate_agent(task: SweepTask, coeffs: np.ndarray, seed: int) -> dict[str, 
     except (NoAnswerError, InputError) as exc:  # InputError: a degenerate cloud for Eq. 3
         out.update(status="empty" if "empty sweep" in str(exc) else "no_subject",
                    message=str(exc))
-        t1 = time.perf_counter()
-    out["capture_s"] = t1 - t0
     out["process_s"] = time.perf_counter() - t1
     return out
+
+
+def evaluate_agent(task: SweepTask, coeffs: np.ndarray, seed: int) -> dict[str, Any]:
+    """Run and score one sweep; never raises for a failed sweep (status says why)."""
+    t0 = time.perf_counter()
+    plan = plan_sweep(coeffs, task.start_xy, task.end_xy, task.z_ref_m, task.step_m,
+                      task.height_range_m)
+    try:
+        rig = _rig(task, seed)
+        frames = []
+        for i, pose in enumerate(plan.scene_T_cam):
+            rig.move_camera(pose)
+            frames.append(rig.capture(index=i, timestamp=0.0))
+    except (NoAnswerError, InputError) as exc:
+        return {"status": "empty" if "empty sweep" in str(exc) else "no_subject",
+                "message": str(exc), "capture_s": time.perf_counter() - t0, "process_s": 0.0}
+    t1 = time.perf_counter()
+    out = score_frames(frames, task, seed)
+    out["capture_s"] = t1 - t0
+    return out
+
+
+def _worker_init() -> None:
+    """Agents' worker processes leave Ctrl-C and SIGTERM to the command: it stops the pool
+    and unwinds (``scan`` resumes from the last complete step), instead of every worker
+    printing its own traceback."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _evaluate_star(args):
@@ -292,7 +320,7 @@ class OptimizeResult:
 
     @property
     def sweeps(self) -> int:
-        return sum(r["status"] != "unreachable" for r in self.rows)
+        return sum(r["status"] not in NOT_RUN for r in self.rows)
 
     @property
     def robot_minutes(self) -> float:
@@ -402,8 +430,15 @@ HISTORY_FIELDS = ["round", "agent", "seed", "status", "a0", "a1", "a2", "a3", "a
 
 def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
                    on_row: Callable[[dict[str, Any]], None] | None = None,
-                   on_round: Callable[[int, int], None] | None = None) -> OptimizeResult:
+                   on_round: Callable[[int, int], None] | None = None,
+                   runner: Callable[..., dict[str, Any]] | None = None) -> OptimizeResult:
     """Optimise the Eq. 6 coefficients for the sweep of ``task`` (module docstring).
+
+    ``runner(round, agent, coeffs, seed, plan)`` replaces the simulated sweep
+    (``evaluate_agent``): the hardware rig's ``HardwareSweeps``, called in this process in
+    agent order (no pool: there is one arm). It returns ``evaluate_agent``'s dict, with
+    ``status`` ``refused`` (and ``message``) for a sweep the safety envelope refuses, and
+    may give its own ``robot_s``.
 
     ``on_row(row)`` is called for every agent in agent order as soon as it is known (the
     command writes history.csv there, so a failure keeps what was written); ``on_round(r, k)``
@@ -415,13 +450,17 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
         A whole round's sweeps are unreachable on the robot model.
     NoAnswerError
         A whole round's sweeps are empty or show no subject.
+    SafetyError
+        A whole round's sweeps are refused by the safety envelope (hardware), or the
+        hardware stopped (protective stop, lost connection: from ``runner``).
     """
     lo, hi = task.height_range_m
     opt = make_optimizer(config, lo, hi)
     rows: list[dict[str, Any]] = []
     clouds: dict[int, tuple] = {}
     best_row, best_plan = None, None
-    pool = ProcessPoolExecutor(config.workers) if config.workers > 1 else None
+    pool = (ProcessPoolExecutor(config.workers, initializer=_worker_init)
+            if config.workers > 1 and runner is None else None)
     try:
         rnd = 0
         while not opt.done:
@@ -434,7 +473,12 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
             seeds = [int(np.random.SeedSequence([config.seed, rnd, k]).generate_state(1)[0])
                      for k in range(len(X))]
             jobs = [(task, X[k], seeds[k]) for k in range(len(X)) if reach[k][0]]
-            results = iter(pool.map(_evaluate_star, jobs) if pool else map(_evaluate_star, jobs))
+            if runner is not None:  # one at a time, as each row is reached (one arm)
+                results = (runner(rnd, k, X[k], seeds[k], plans[k]) for k in range(len(X))
+                           if reach[k][0])
+            else:
+                results = iter(pool.map(_evaluate_star, jobs) if pool
+                               else map(_evaluate_star, jobs))
             scores = np.full(len(X), np.nan)
             round_best = None
             for k, x in enumerate(X):
@@ -453,8 +497,9 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
                 else:
                     res = next(results)
                     pts, cols = res.pop("subject_points", None), res.pop("subject_colors", None)
+                    robot_s = res.pop("robot_s", None)
                     row.update(res)
-                    row["robot_s"] = robot_seconds(plan, config)
+                    row["robot_s"] = robot_seconds(plan, config) if robot_s is None else robot_s
                     if row["status"] == "ok":
                         scores[k] = row["score"]
                         if round_best is None or row["score"] > round_best[0]:
@@ -469,6 +514,12 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
             if not np.isfinite(scores).any():
                 status = {r["status"] for r in rows if r["round"] == rnd}
                 msgs = [r["message"] for r in rows if r["round"] == rnd and r["message"]]
+                if "refused" in status and status <= set(NOT_RUN):
+                    first = next(r["message"] for r in rows
+                                 if r["round"] == rnd and r["status"] == "refused")
+                    raise SafetyError(f"round {rnd}: the safety envelope refuses every sweep "
+                                      f"({first})", hint="nothing was sent for them; change "
+                                      "--height-range or the rig file's envelope")
                 if status == {"unreachable"}:
                     raise UnreachableError(f"round {rnd}: every sweep is unreachable on the "
                                            f"{reacher.robot} ({msgs[0]})",
@@ -484,3 +535,155 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     return OptimizeResult(rows=rows, best=best_row, best_plan=best_plan, rounds=rnd,
                           converged_at=getattr(opt, "converged_at", None), clouds=clouds,
                           height_range_m=(lo, hi), config=config)
+
+
+# -- the hardware rig (issue 11) -----------------------------------------------------------
+
+def move_seconds(moves, start_xyz: np.ndarray, settle_s: float, capture_s: float) -> float:
+    """Robot time of checked hardware moves (``URArm`` ``MovePlan``s) from ``start_xyz``:
+    per move its distance / speed + speed / acceleration (ramp up and down), plus the settle
+    and exposure of one frame."""
+    t, prev = 0.0, np.asarray(start_xyz, float)
+    for m in moves:
+        p = m.tcp_target[:3, 3]
+        t += float(np.linalg.norm(p - prev)) / m.speed_m_s + m.speed_m_s / m.accel_m_s2
+        t += settle_s + capture_s
+        prev = p
+    return t
+
+
+class HardwareSweeps:
+    """Each agent's sweep moved and recorded on one hardware rig (``optimize_sweep``'s
+    ``runner``), then processed exactly as in simulation.
+
+    Before a sweep is started its whole path, from wherever the arm is, is checked against
+    the rig file's envelope (``URArm.plan_moves``); a refused sweep is not started (status
+    ``refused``, the violation as message) and the arm stays where it is. A permitted sweep
+    is recorded by ``rig.capture.record`` into ``captures/optimize_r{round}_a{agent}/`` (a
+    normal capture folder: replayable, scorable offline; a failure half way keeps the
+    frames so far, ``"complete": false``), read back and composited in the scene frame.
+
+    Parameters
+    ----------
+    rig : Rig
+        The hardware rig (``surfcli.rig.hardware.build_hardware``, executing, camera open).
+    run : RunDir
+    task : SweepTask
+    depth_scale : float
+        The camera's depth unit, for the frame files.
+    capture_config : CaptureConfig
+        ``rig="hardware"``, the rig file's ``settle_s``.
+    """
+
+    NAME = "optimize_r{round}_a{agent}"
+
+    def __init__(self, rig, run, task: SweepTask, depth_scale: float, capture_config,
+                 on_frame: Callable[[int], None] | None = None):
+        self.rig, self.run, self.task = rig, run, task
+        self.depth_scale, self.capture_config = depth_scale, capture_config
+        self.on_frame = on_frame
+        self.captures: list[Any] = []  # CaptureResult of every recorded sweep
+
+    def base_poses(self, plan: SweepPlan) -> np.ndarray:
+        """(n, 4, 4) planned camera poses of ``plan`` in the robot base frame."""
+        return self.rig.base_T_scene @ plan.scene_T_cam
+
+    def check(self, plan: SweepPlan, label: str, via: np.ndarray | None = None):
+        """``(ok, why, moves)``: the envelope check of ``plan`` from the arm's current pose
+        (through the flange pose ``via`` first, when given: the previous sweep's end)."""
+        from surfcli.geometry.transforms import inv
+        from surfcli.rig.hardware.ur import EnvelopeViolation
+
+        flanges = self.base_poses(plan) @ inv(self.rig.tool_T_cam)
+        if via is not None:
+            flanges = np.concatenate([via[None], flanges])
+        try:  # a protective stop or a lost connection is not a refusal: it propagates
+            moves = self.rig.robot.plan_moves(flanges, what=label)
+        except EnvelopeViolation as exc:
+            return False, str(exc), []
+        return True, "ok", moves[1:] if via is not None else moves
+
+    def __call__(self, rnd: int, agent: int, coeffs: np.ndarray, seed: int,
+                 plan: SweepPlan) -> dict[str, Any]:
+        from surfcli.geometry.transforms import inv
+        from surfcli.rig.capture import record
+        from surfcli.runs.frames import read_frame
+
+        ok, why, _moves = self.check(plan, f"round {rnd} agent {agent} pose")
+        if not ok:
+            return {"status": "refused", "message": why, "robot_s": 0.0}
+        name = self.NAME.format(round=rnd, agent=agent)
+        t0 = time.perf_counter()
+        # replaces a capture of the same name from an earlier optimize in this run directory
+        res = record(self.run, name, self.rig, self.base_poses(plan), self.capture_config,
+                     self.depth_scale, overwrite=True, on_frame=self.on_frame)
+        self.captures.append(res)
+        t1 = time.perf_counter()
+        frames = [read_frame(f) for f in res.files if f.suffix == ".npz"]
+        scene_T_base = inv(self.rig.base_T_scene)
+        for f in frames:  # process in the scene frame, as the simulated sweeps are
+            f.base_T_cam = scene_T_base @ f.base_T_cam
+        out = score_frames(frames, self.task, seed)
+        out.update(capture_s=t1 - t0, robot_s=res.seconds_robot, capture=name)
+        return out
+
+
+def plan_first_round(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
+                     sweeps: HardwareSweeps) -> dict[str, Any]:
+    """The hardware dry run: the first round's sweeps (the optimiser's first draws, known
+    from the seed), each checked on the robot model and then, from the end of the previous
+    permitted sweep (the first from the arm's current pose), against the envelope; nothing
+    is sent. Later rounds depend on the scores of recorded sweeps and cannot be planned."""
+    lo, hi = task.height_range_m
+    opt = make_optimizer(config, lo, hi)
+    X = np.asarray(opt.ask(), float)
+    arm = sweeps.rig.robot
+    settle = float(arm.hw.settle_s)
+    start = arm.reported_pose() @ arm.flange_T_tcp
+    via = None
+    out = []
+    for k, x in enumerate(X):
+        plan = plan_sweep(x, task.start_xy, task.end_xy, task.z_ref_m, task.step_m, (lo, hi))
+        row: dict[str, Any] = {"agent": k, "coeffs": [float(v) for v in x],
+                               "frames": len(plan.s), "path_m": round(plan.path_length_m, 4),
+                               "h_min": round(float(plan.heights_m.min()), 4),
+                               "h_max": round(float(plan.heights_m.max()), 4),
+                               "status": "ok", "message": "", "robot_s": 0.0}
+        ok, why = reacher.check(plan.scene_T_cam)
+        if not ok:
+            row.update(status="unreachable", message=why)
+            out.append(row)
+            continue
+        label = (f"round 0 agent {k} pose" if via is None else
+                 f"round 0 agent {k} pose (1 = the previous sweep's end)")
+        ok, why, moves = sweeps.check(plan, label, via)
+        if not ok:
+            row.update(status="refused", message=why)
+            out.append(row)
+            continue
+        row.update(robot_s=round(move_seconds(moves, start[:3, 3], settle, config.capture_s), 2),
+                   max_speed_m_s=max(m.speed_m_s for m in moves),
+                   max_accel_m_s2=max(m.accel_m_s2 for m in moves),
+                   near_patient_moves=int(sum(m.near_patient for m in moves)),
+                   min_clearance_m=None if moves[0].min_clearance_m is None else
+                   round(min(m.min_clearance_m for m in moves), 4),
+                   commands=[m.command() for m in moves])
+        start = moves[-1].tcp_target
+        via = moves[-1].flange_target
+        out.append(row)
+    n_ok = sum(r["status"] == "ok" for r in out)
+    rounds = config.cem.n_epochs if config.optimizer == "cem" else (
+        math.ceil(config.bo.budget / max(1, len(X))) if config.optimizer == "bo" else 1)
+    first_min = sum(r["robot_s"] for r in out) / 60.0
+    return {"dry_run": True, "sent": 0, "optimizer": config.optimizer, "seed": config.seed,
+            "round": 0, "sweeps": len(out), "permitted": n_ok,
+            "refused": sum(r["status"] == "refused" for r in out),
+            "unreachable": sum(r["status"] == "unreachable" for r in out),
+            "frames": sum(r["frames"] for r in out if r["status"] == "ok"),
+            "robot_minutes_round_0": round(first_min, 2),
+            "rounds_planned": rounds,
+            "robot_minutes_estimate": round(first_min * rounds, 2),
+            "height_range_m": [lo, hi], "robot_host": arm.hw.robot_host,
+            "patient_surface_points": None if arm.surface is None else
+            int(len(arm.surface.points)),
+            "per_sweep": out}

@@ -63,6 +63,12 @@ CONTACT_CHECKED_LINKS = 3  # during probe contact only links 0..3 keep the clear
 # wrist, 4-6, and the tool/sensor, 7, are exempt)
 
 
+class EnvelopeViolation(SafetyError):
+    """A plan the safety envelope refuses (``URArm.plan_moves``), raised before anything is
+    sent; unlike the other ``SafetyError``s (a stop, a lost connection) the arm is fine and
+    a caller may plan something else."""
+
+
 def _check_hint(host: str, port: int) -> str:
     return (f"check the network (ping {host}), that the controller is on and in Remote "
             f"Control mode (PolyScope: Settings > System > Remote Control, then the pendant's "
@@ -387,7 +393,7 @@ class URArm:
         clear_ok = clear >= env.clearance_m
         bad = ~(box_ok & reach.ok & clear_ok)
         if bad.any():
-            raise SafetyError(self._violation_text(bad, box_ok, reach, clear_ok, clear,
+            raise EnvelopeViolation(self._violation_text(bad, box_ok, reach, clear_ok, clear,
                                                    pts_scene, seg, n, what),
                               hint="nothing was sent; change the plan or the rig file's "
                                    "envelope (docs/hardware.md)")

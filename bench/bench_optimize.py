@@ -14,6 +14,7 @@ optimisation runs are in worker processes) with the 1-min load average.
 from __future__ import annotations
 
 import os
+import sys
 import statistics
 import tempfile
 import time
@@ -157,6 +158,9 @@ def run() -> list[dict]:
             hit = _sweeps_to(bo_s, target)
             hits.append(hit)
             ratios.append(np.nanmax(bo_s) / np.nanmax(cem_s))
+            print(f"    {shape} seed {seed}: CEM best {np.nanmax(cem_s):.4f} "
+                  f"({res['cem_s']:.0f} s), BO best {np.nanmax(bo_s):.4f} ({res['bo_s']:.0f} s), "
+                  f"BO sweeps to 99 % of CEM: {hit}", file=sys.stderr, flush=True)
             tag = f"{shape}.s{seed}"
             out.append({"name": f"optimize.{tag}.cem_best", "value": round(np.nanmax(cem_s), 4),
                         "unit": "score", "target": "-",

@@ -49,3 +49,22 @@ def needs_pcl(name: str) -> Path:
     if not p.is_file():
         pytest.skip(f"real capture {p} not present")
     return p
+
+
+def make_cylinder_run(root: Path, localize: bool = False) -> tuple[Path, Path]:
+    """A 0.2 m cylinder phantom (seed 0) in ``root/cyl`` and a run ``root/run`` with one
+    frame from 0.45 m (capture ``top``), localized if asked; returns (scene, run)."""
+    from surfcli.cli import main
+
+    scene, run = root / "cyl", root / "run"
+
+    def call(*a):
+        try:
+            main([str(v) for v in a])
+        except SystemExit as e:
+            assert e.code == 0, a
+    call("sim", "phantom", "cylinder", "--seed", "0", "--length", "0.2", "--out", scene)
+    call("capture", run, "--scene", scene, "--pose", "0,0,0.45", "--name", "top")
+    if localize:
+        call("localize", run)
+    return scene, run

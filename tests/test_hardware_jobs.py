@@ -72,21 +72,10 @@ def in_box_scene(targets, base_T_scene, env):
 @pytest.fixture(scope="module")
 def cyl(tmp_path_factory):
     """A cylinder phantom, and a run with a single-shot capture and its localize."""
-    from surfcli.cli import COMMANDS, main
+    from conftest import make_cylinder_run
     from surfcli.rig.sim.scene import load_scene
 
-    root = tmp_path_factory.mktemp("hwopt")
-    scene, run = root / "cyl", root / "run"
-
-    def call(*a):
-        try:
-            main([str(v) for v in a])
-        except SystemExit as e:
-            assert e.code == 0
-    call("sim", "phantom", "cylinder", "--seed", "0", "--length", "0.2", "--out", scene)
-    call("capture", run, "--scene", scene, "--pose", "0,0,0.45", "--name", "top")
-    COMMANDS.setdefault("localize", ("surfcli.cli.localize", "localize", ""))
-    call("localize", run)
+    scene, run = make_cylinder_run(tmp_path_factory.mktemp("hwopt"), localize=True)
     return load_scene(scene), scene, run
 
 

@@ -60,15 +60,19 @@ def test_edge_points_on_a_step():
     assert not cl.detect_edge_pixels(D, threshold_m=0.015).any()
 
 
-def test_density_classes_and_frontier_incremental():
-    # dense half plane (0.2 mm grid) next to a sparse one (1 mm grid)
+def dense_and_sparse_planes():
+    """A dense half plane (0.2 mm grid, 10 x 10 mm) next to a sparse one (1 mm grid)."""
     g = np.arange(0, 10, 0.2) * 1e-3
     X, Y = np.meshgrid(g, g)
     dense = np.column_stack((X.ravel(), Y.ravel(), np.zeros(X.size)))
     s = np.arange(10.5, 20, 1.0) * 1e-3
     Xs, Ys = np.meshgrid(s, np.arange(0, 10, 1.0) * 1e-3)
     sparse = np.column_stack((Xs.ravel(), Ys.ravel(), np.zeros(Xs.size)))
-    P = np.concatenate([dense, sparse])
+    return dense, sparse, np.concatenate([dense, sparse])
+
+
+def test_density_classes_and_frontier_incremental():
+    dense, sparse, P = dense_and_sparse_planes()
     cfg = cl.ClassifyConfig(min_neighbours=60)
     st = cl.classify_points(cl.PointClasses(), P, np.ones(len(P), bool),
                             np.zeros(len(P), bool), 0, cfg)
@@ -78,7 +82,7 @@ def test_density_classes_and_frontier_incremental():
     fx = st.points[c == cl.FRONTIER, 0]
     assert len(fx) and fx.min() > 0.0085 - 1e-9 and fx.max() < 0.0125  # at the border
     # a second, dense recording of the sparse half turns it core and the frontier goes
-    Xd, Yd = np.meshgrid(np.arange(10.1, 20, 0.2) * 1e-3, g)
+    Xd, Yd = np.meshgrid(np.arange(10.1, 20, 0.2) * 1e-3, np.arange(0, 10, 0.2) * 1e-3)
     more = np.column_stack((Xd.ravel(), Yd.ravel(), np.zeros(Xd.size)))
     st = cl.classify_points(st, more, np.ones(len(more), bool), np.zeros(len(more), bool), 1,
                             cfg)

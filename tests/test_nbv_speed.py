@@ -73,13 +73,9 @@ def test_density_grid_close_to_the_exact_ball_on_a_surface():
 
 @pytest.mark.parametrize("density", ["grid", "kdtree"])
 def test_classes_dense_sparse_and_bad_method(density):
-    g = np.arange(0, 10, 0.2) * 1e-3
-    X, Y = np.meshgrid(g, g)
-    dense = np.column_stack((X.ravel(), Y.ravel(), np.zeros(X.size)))
-    s = np.arange(10.5, 20, 1.0) * 1e-3
-    Xs, Ys = np.meshgrid(s, np.arange(0, 10, 1.0) * 1e-3)
-    sparse = np.column_stack((Xs.ravel(), Ys.ravel(), np.zeros(Xs.size)))
-    P = np.concatenate([dense, sparse])
+    from test_nbv import dense_and_sparse_planes
+
+    dense, sparse, P = dense_and_sparse_planes()
     cfg = cl.ClassifyConfig(min_neighbours=60, density=density)
     st = cl.classify_points(cl.PointClasses(), P, np.ones(len(P), bool),
                             np.zeros(len(P), bool), 0, cfg)

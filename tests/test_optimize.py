@@ -103,19 +103,9 @@ def test_bo_finds_known_optimum_in_20():
 
 @pytest.fixture(scope="module")
 def cyl_run(tmp_path_factory):
-    from surfcli.cli import main
+    from conftest import make_cylinder_run
 
-    root = tmp_path_factory.mktemp("opt")
-    scene, run = root / "cyl", root / "run"
-
-    def call(*a):
-        try:
-            main([str(v) for v in a])
-        except SystemExit as e:
-            assert e.code == 0
-    call("sim", "phantom", "cylinder", "--seed", "0", "--length", "0.2", "--out", scene)
-    call("capture", run, "--scene", scene, "--pose", "0,0,0.45", "--name", "top")
-    return scene, run
+    return make_cylinder_run(tmp_path_factory.mktemp("opt"))
 
 
 def _localize(run):

@@ -112,15 +112,20 @@ class Envelope:
                 "joint_limits_rad": self.joint_limits_rad.tolist()}
 
 
+def _known_fields(doc: Any, keys: set[str], where: str) -> None:
+    """A rig-file block must be an object of known fields (a typo must not pass silently)."""
+    if not isinstance(doc, dict):
+        raise InputError(f"{where}: must be an object", hint="see docs/hardware.md")
+    extra = sorted(set(doc) - keys)
+    if extra:
+        raise InputError(f"{where}: unknown field(s) {', '.join(extra)}",
+                         hint="valid fields: " + ", ".join(sorted(keys)))
+
+
 def parse_envelope(doc: Any, path: str | Path) -> Envelope:
     """The rig file's ``envelope`` block; ``InputError`` naming the bad field."""
     where = f"{path}: envelope"
-    if not isinstance(doc, dict):
-        raise InputError(f"{where}: must be an object", hint="see docs/hardware.md")
-    extra = sorted(set(doc) - _ENV_KEYS)
-    if extra:
-        raise InputError(f"{where}: unknown field(s) {', '.join(extra)}",
-                         hint="valid fields: " + ", ".join(sorted(_ENV_KEYS)))
+    _known_fields(doc, _ENV_KEYS, where)
     missing = sorted(_ENV_KEYS - set(doc))
     if missing:
         raise InputError(f"{where}: missing field(s) {', '.join(missing)}",
@@ -229,12 +234,7 @@ class HardwareConfig:
 def parse_hardware(doc: Any, path: str | Path) -> HardwareConfig:
     """The rig file's ``hardware`` block; ``InputError`` naming the bad field."""
     where = f"{path}: hardware"
-    if not isinstance(doc, dict):
-        raise InputError(f"{where}: must be an object", hint="see docs/hardware.md")
-    extra = sorted(set(doc) - _HW_KEYS)
-    if extra:
-        raise InputError(f"{where}: unknown field(s) {', '.join(extra)}",
-                         hint="valid fields: " + ", ".join(sorted(_HW_KEYS)))
+    _known_fields(doc, _HW_KEYS, where)
     host = doc.get("robot_host")
     if not isinstance(host, str) or not host.strip():
         raise InputError(f"{where}: 'robot_host' must be the controller's address "

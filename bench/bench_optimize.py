@@ -136,7 +136,8 @@ def run() -> list[dict]:
                         f"0.265, 0.35 m; max |score difference| {max(dscore):.4f}"})
 
     # 2. sweeps-to-target: CEM (70) vs BO (20) on the same phantom and seed
-    hits, ratios = [], []
+    hits, ratios, fresh_ratios = [], [], []
+    reeval = int(os.environ.get("BENCH_OPT_REEVAL", 4))
     for shape in shapes:
         kind, params = SHAPES[shape]
         for seed in range(seeds):
@@ -158,10 +159,24 @@ def run() -> list[dict]:
             hit = _sweeps_to(bo_s, target)
             hits.append(hit)
             ratios.append(np.nanmax(bo_s) / np.nanmax(cem_s))
+            tag = f"{shape}.s{seed}"
+            # the best of 70 noisy scores is biased upwards more than the best of 20 (the
+            # winner's curse): sweep each optimiser's chosen trajectory again on fresh noise
+            fresh = {n: float(np.nanmean([evaluate_agent(task, np.array(
+                [res[n].best[f"a{i}"] for i in range(5)]), 10_000 + j).get("score", np.nan)
+                for j in range(reeval)])) for n in ("cem", "bo")}
+            fresh_ratios.append(fresh["bo"] / fresh["cem"])
             print(f"    {shape} seed {seed}: CEM best {np.nanmax(cem_s):.4f} "
                   f"({res['cem_s']:.0f} s), BO best {np.nanmax(bo_s):.4f} ({res['bo_s']:.0f} s), "
-                  f"BO sweeps to 99 % of CEM: {hit}", file=sys.stderr, flush=True)
-            tag = f"{shape}.s{seed}"
+                  f"BO sweeps to 99 % of CEM: {hit}; chosen trajectories on {reeval} fresh "
+                  f"noise draws: CEM {fresh['cem']:.4f}, BO {fresh['bo']:.4f} "
+                  f"({fresh['bo'] / fresh['cem'] * 100:.1f} %)", file=sys.stderr, flush=True)
+            out.append({"name": f"optimize.{tag}.bo_vs_cem_fresh_noise",
+                        "value": round(fresh["bo"] / fresh["cem"] * 100, 1), "unit": "%",
+                        "target": ">= 99",
+                        "note": f"each optimiser's best trajectory swept again with {reeval} "
+                                f"fresh noise seeds: CEM {fresh['cem']:.4f}, BO "
+                                f"{fresh['bo']:.4f}"})
             out.append({"name": f"optimize.{tag}.cem_best", "value": round(np.nanmax(cem_s), 4),
                         "unit": "score", "target": "-",
                         "note": f"{len(cem_s)} sweeps ({epochs} epochs x 10), step {step} m, "
@@ -219,6 +234,13 @@ def run() -> list[dict]:
                 "note": f"{len(hits)} runs ({','.join(shapes)} x {seeds} seeds; the issue asks "
                         f"3 shapes x 5 seeds: recipes/sweeps_to_target.sh); BO/CEM best "
                         f"mean {np.mean(ratios) * 100:.1f} %"})
+    out.append({"name": "optimize.bo_vs_cem_fresh_noise_mean",
+                "value": round(float(np.mean(fresh_ratios)) * 100, 1), "unit": "%",
+                "target": ">= 99",
+                "note": f"{len(fresh_ratios)} runs; BO's best trajectory (20 sweeps) against "
+                        f"CEM's (70), each swept again with {reeval} fresh noise seeds; min "
+                        f"{np.min(fresh_ratios) * 100:.1f} %, max "
+                        f"{np.max(fresh_ratios) * 100:.1f} %"})
     return out
 
 

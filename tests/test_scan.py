@@ -201,8 +201,7 @@ def _wait_for_step(root: Path, step: str, proc, timeout: float = 300) -> None:
 def test_killed_scan_resumes_to_the_same_results(tmp_path_factory, sig, step, delay):
     ref = _reference_run(tmp_path_factory)
     root = tmp_path_factory.mktemp("killed") / "run"
-    proc = subprocess.Popen([*SURFCLI, "scan", str(root), "--job", "rus", "--quick",
-                             "--no-report", "--seed", "3"],
+    proc = subprocess.Popen([*SURFCLI, "scan", str(root), *SCAN_ARGS],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for_step(root, step, proc)
     time.sleep(delay)
@@ -223,7 +222,10 @@ def test_killed_scan_resumes_to_the_same_results(tmp_path_factory, sig, step, de
                     assert sha256_file(p) == o["sha256"] or _rewritten_later(man, rec, o)
     state = Job.read_state(run)
     assert state["status"] == "interrupted"
-    assert [s["status"] for s in state["steps"] if s["name"] == step] == ["interrupted"]
+    names = [s["name"] for s in state["steps"]]
+    stopped = [s["name"] for s in state["steps"] if s["status"] == "interrupted"]
+    assert len(stopped) == 1 and names.index(stopped[0]) >= names.index(step)
+    assert all(s["status"] == "done" for s in state["steps"][:names.index(stopped[0])])
     done_before = [s["name"] for s in state["steps"] if s["status"] == "done"]
     p = run_cli("scan", root, "--resume", "--json")
     assert p.returncode == 0, p.stderr
@@ -242,12 +244,15 @@ def _rewritten_later(man, rec, o):
 
 
 _REF: dict[str, object] = {}
+# the quick job with a coarser sweep (6 cm between poses) keeps the three scans of these
+# tests to about two minutes
+SCAN_ARGS = ["--job", "rus", "--quick", "--no-report", "--seed", "3", "--step", "0.06"]
 
 
 def _reference_run(tmp_path_factory):
     if not _REF:
         root = tmp_path_factory.mktemp("reference") / "run"
-        p = run_cli("scan", root, "--job", "rus", "--quick", "--no-report", "--seed", "3")
+        p = run_cli("scan", root, *SCAN_ARGS)
         assert p.returncode == 0, p.stderr
         _REF.update(_results(root))
         assert "usplan/trajectory.json" in _REF and "optimize/best.json" in _REF

@@ -9,7 +9,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -28,23 +27,31 @@ def _steps(summary: dict) -> str:
     return ", ".join(f"{s['name']} {s['seconds']:.1f}" for s in summary["steps"])
 
 
+KEEP = Path(__file__).resolve().parents[1] / "runs" / "bench-scan"
+"""The runs are kept here (git-ignored): bench_scan_vs_constant re-sweeps the paper-CEM run's
+best trajectory against constant heights."""
+
+
 def run() -> list[dict]:
+    import shutil
+
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for label, args, target in (("rus_quick", ["--job", "rus", "--quick"], "< 60"),
-                                    ("rus_paper_cem", ["--job", "rus"], "< 300"),
-                                    ("wound_quick", ["--job", "wound", "--quick"], "-")):
-            wall, s = _scan(Path(tmp) / label, *args)
-            load = os.getloadavg()[0]
-            res = s["summary"]
-            key = (f"best score {res.get('optimize_best_score', 0):.4f} in "
-                   f"{res.get('optimize_sweeps')} sweeps, final score {res.get('score', 0):.4f}, "
-                   f"F {res.get('fscore', 0):.3f}, vessel coverage {res.get('vessel_coverage')}"
-                   if "rus" in label else
-                   f"{res.get('views')} views ({res.get('stop_reason')}), accuracy "
-                   f"{res.get('accuracy_mean_mm', 0):.3f} mm, F {res.get('fscore', 0):.3f}")
-            rows.append({"name": f"scan.{label}", "value": round(wall, 1), "unit": "s",
-                         "target": target,
-                         "note": f"seed 0, report included; {key}; steps (s): {_steps(s)}; "
-                                 f"load average {load:.1f} on 2 cores"})
+    shutil.rmtree(KEEP, ignore_errors=True)
+    KEEP.mkdir(parents=True)
+    for label, args, target in (("rus_quick", ["--job", "rus", "--quick"], "< 60"),
+                                ("rus_paper_cem", ["--job", "rus"], "< 300"),
+                                ("wound_quick", ["--job", "wound", "--quick"], "-")):
+        wall, s = _scan(KEEP / label, *args)
+        load = os.getloadavg()[0]
+        res = s["summary"]
+        key = (f"best score {res.get('optimize_best_score', 0):.4f} in "
+               f"{res.get('optimize_sweeps')} sweeps, final score {res.get('score', 0):.4f}, "
+               f"F {res.get('fscore', 0):.3f}, vessel coverage {res.get('vessel_coverage')}"
+               if "rus" in label else
+               f"{res.get('views')} views ({res.get('stop_reason')}), accuracy "
+               f"{res.get('accuracy_mean_mm', 0):.3f} mm, F {res.get('fscore', 0):.3f}")
+        rows.append({"name": f"scan.{label}", "value": round(wall, 1), "unit": "s",
+                     "target": target,
+                     "note": f"seed 0, report included; {key}; steps (s): {_steps(s)}; "
+                             f"load average {load:.1f} on 2 cores"})
     return rows

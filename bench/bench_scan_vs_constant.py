@@ -4,8 +4,9 @@ heights between), each captured, composed, scored and evaluated against the phan
 as a user would (``capture --trajectory`` → ``register`` → ``score`` → ``eval``), for several
 sensor-noise seeds so that a difference can be told from noise.
 
-Environment: ``BENCH_SCAN_RUN`` reuses a finished ``surfcli scan --job rus`` run (its
-``optimize/best.json``); otherwise one is made (the paper's CEM, ~4 min). ``BENCH_NOISE_SEEDS``
+Environment: ``BENCH_SCAN_RUN`` names a finished ``surfcli scan --job rus`` run (its
+``optimize/best.json``); by default the paper-CEM run that ``bench_scan`` just kept in
+``runs/bench-scan/rus_paper_cem``, else one is made (the paper's CEM, ~4 min). ``BENCH_NOISE_SEEDS``
 (default 3).
 """
 
@@ -53,7 +54,9 @@ def run() -> list[dict]:
     t0 = time.perf_counter()
     seeds = range(1, 1 + int(os.environ.get("BENCH_NOISE_SEEDS", "3")))
     with tempfile.TemporaryDirectory() as tmp:
-        src = os.environ.get("BENCH_SCAN_RUN")
+        kept = Path(__file__).resolve().parents[1] / "runs" / "bench-scan" / "rus_paper_cem"
+        src = os.environ.get("BENCH_SCAN_RUN") or (str(kept) if (
+            kept / "optimize" / "best.json").exists() else None)
         if not src:
             src = str(Path(tmp) / "scan")
             p = subprocess.run([sys.executable, "-m", "surfcli", "scan", src, "--job", "rus",
@@ -90,10 +93,10 @@ def run() -> list[dict]:
               f"score -> eval (tau 2 mm) of the leg phantom; optimised = scan's CEM best.json "
               f"(h {min(best['heights_m']):.3f}-{max(best['heights_m']):.3f} m, first {hs})")
     return [
-        {"name": "optimised_vs_constant.score_minus_best_constant",
+        {"name": "scan_vs_constant.score_minus_best_constant",
          "value": round(float(mean["optimised"][0] - mean[best_s][0]), 4), "unit": "score",
          "target": "> 0", "note": f"best constant by score: {best_s}; {common}; {table}"},
-        {"name": "optimised_vs_constant.fscore_minus_best_constant",
+        {"name": "scan_vs_constant.fscore_minus_best_constant",
          "value": round(float(mean["optimised"][1] - mean[best_f][1]), 4), "unit": "F-score",
          "target": "> 0",
          "note": f"best constant by F: {best_f}; optimised minus h0.170: "

@@ -257,3 +257,20 @@ def _reference_run(tmp_path_factory):
         _REF.update(_results(root))
         assert "usplan/trajectory.json" in _REF and "optimize/best.json" in _REF
     return _REF
+
+
+def test_resume_with_its_scene_gone_exits_2_and_keeps_the_run(tmp_path):
+    from surfcli.rig.sim.primitives import plane_scene
+    from surfcli.rig.sim.scene import save_scene
+
+    save_scene(plane_scene(), tmp_path / "scene")
+    run = RunDir(tmp_path / "r").ensure()
+    Job(run, "rus", {"job": "rus", "scene": str(tmp_path / "scene"), "seed": 0},
+        _steps(run.root, [])).save()
+    before = {p: p.read_bytes() for p in run.root.rglob("*") if p.is_file()}
+    import shutil
+
+    shutil.rmtree(tmp_path / "scene")
+    p = run_cli("scan", run.root, "--resume")
+    assert p.returncode == 2 and "scene" in p.stderr and "Traceback" not in p.stderr
+    assert {p: p.read_bytes() for p in run.root.rglob("*") if p.is_file()} == before

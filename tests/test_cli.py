@@ -75,3 +75,19 @@ def test_sim_scene_writes_a_loadable_scene(cli, tmp_path):
     assert load_scene(tmp_path / "box").mesh("box").vertices[:, 2].max() == pytest.approx(0.1)
     r = cli("sim", "scene", "cylinder", "--out", tmp_path / "c", "--radius", "-1")
     assert r.code == 2 and "radius must be a positive" in r.err
+
+
+def test_native_prints_go_to_stderr_and_stdout_keeps_results():
+    code = ("import os; from surfcli.cli import _results_only_on_stdout as f; f(); "
+            "os.write(1, b'[Open3D WARNING] native\\n'); print('{\"result\": 1}')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == '{"result": 1}\n'
+    assert "[Open3D WARNING] native" in out.stderr
+
+
+def test_json_output_of_a_command_parses(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "surfcli", "sim", "phantom", "cylinder",
+                          "--out", str(tmp_path / "c"), "--json"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["path"] == str(tmp_path / "c")

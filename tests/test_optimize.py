@@ -178,3 +178,43 @@ def test_bad_height_range_exit_2(cli, cyl_run):
     _localize(run)
     assert cli("optimize", run, "--scene", scene, "--height-range", "0.3,0.2").code == 2
     assert cli("optimize", run, "--scene", scene, "--height-range", "x").code == 2
+
+
+def test_workers_die_with_the_command(tmp_path):
+    """SIGKILL of `surfcli optimize` leaves no agent worker behind (PR_SET_PDEATHSIG)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import make_cylinder_run
+
+    scene, run = make_cylinder_run(tmp_path, localize=True)
+    proc = subprocess.Popen([sys.executable, "-m", "surfcli", "optimize", str(run), "--scene",
+                             str(scene), "--robot", "free", "--workers", "2"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children():
+        out = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True)
+        return [int(x) for x in out.stdout.split()]
+    t0 = time.time()
+    while len(children()) < 2 and time.time() - t0 < 60:
+        time.sleep(0.1)
+    workers = children()
+    assert len(workers) >= 2, "the pool never started"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    t0 = time.time()
+    while time.time() - t0 < 5 and any(_alive(w) for w in workers):
+        time.sleep(0.05)
+    assert not any(_alive(w) for w in workers)
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except OSError:
+        return False

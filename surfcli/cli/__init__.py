@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the group and map failures to exit codes."""
     from surfcli.errors import SurfcliError
 
+    _results_only_on_stdout()
     try:
         cli.main(args=argv, prog_name="surfcli", standalone_mode=False)
     except SurfcliError as exc:
@@ -90,6 +91,29 @@ def main(argv: list[str] | None = None) -> None:
                "SURFCLI_DEBUG=1 for the traceback and report it)")
         sys.exit(1)
     sys.exit(0)
+
+
+def _results_only_on_stdout() -> None:
+    """Point file descriptor 1 at stderr and give Python's ``sys.stdout`` its own copy of the
+    real stdout, so that what native libraries print (Open3D's warnings, depthai's and
+    ur_rtde's log lines go to fd 1 directly) lands on stderr and stdout carries only results
+    (``--json | jq`` stays valid). Only for the real process stdout; a captured one (tests,
+    an embedding program) is left alone."""
+    try:
+        if sys.stdout is None or sys.stdout.fileno() != 1 or getattr(sys, "_surfcli_fd1", 0):
+            return
+    except (AttributeError, ValueError, OSError):
+        return
+    import io
+
+    if not isinstance(sys.stdout, io.TextIOWrapper):
+        return
+    sys.stdout.flush()
+    results = os.dup(1)
+    os.dup2(2, 1)
+    sys.stdout = os.fdopen(results, "w", buffering=1, encoding=sys.stdout.encoding,
+                           errors=sys.stdout.errors)
+    sys._surfcli_fd1 = 1  # type: ignore[attr-defined]
 
 
 def _interrupted(exc: KeyboardInterrupt | None) -> None:

@@ -276,13 +276,22 @@ def evaluate_agent(task: SweepTask, coeffs: np.ndarray, seed: int) -> dict[str, 
 
 
 def _worker_init() -> None:
-    """Agents' worker processes leave Ctrl-C and SIGTERM to the command: it stops the pool
-    and unwinds (``scan`` resumes from the last complete step), instead of every worker
-    printing its own traceback."""
+    """Agents' worker processes leave Ctrl-C (sent to the whole foreground process group) to
+    the command, which stops the pool and unwinds (``scan`` resumes from the last complete
+    step), instead of every worker printing its own traceback. SIGTERM keeps its default, so
+    a group kill still ends them, and on Linux a worker is killed when the command dies
+    (``PR_SET_PDEATHSIG``), so a command killed outright leaves no orphans behind."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))
+    except (OSError, AttributeError):  # not Linux/glibc: the pool's own shutdown applies
+        pass
 
 
 def _evaluate_star(args):

@@ -1,6 +1,6 @@
 """Keep native libraries' log lines off stdout, where ``--json`` results go.
 
-depthai (spdlog), ur_rtde's C++ client and Open3D's readers print to file descriptor 1
+depthai (spdlog), ur_rtde's and ur_analytic_ik's C++ code and Open3D's readers print to file descriptor 1
 directly, so Python's ``sys.stdout`` redirection cannot catch them. ``native_stdout_to_stderr`` points fd 1 at
 stderr for the duration of a call: the lines stay visible, and stdout keeps only results.
 """
@@ -28,6 +28,12 @@ def native_stdout_to_stderr() -> Iterator[None]:
         try:
             sys.stdout.flush()
         except ValueError:
+            pass
+        try:
+            import ctypes
+
+            ctypes.CDLL(None).fflush(None)  # C stdio buffers before fd 1 is restored
+        except OSError:
             pass
         os.dup2(saved, 1)
         os.close(saved)

@@ -19,16 +19,14 @@ cross-checks (``tests/test_robot.py``) with its stdout diverted to stderr.
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
-import sys
 from dataclasses import dataclass
 
 import numpy as np
 
 from surfcli.geometry.transforms import inv as inv_rigid
 from surfcli.robot.models import RobotModel
+from surfcli.stdio import native_stdout_to_stderr
 
 TWO_PI = 2.0 * math.pi
 _DOMAIN_TOL = 1e-9  # acos/asin arguments this far beyond +-1 are clipped (round-off)
@@ -300,29 +298,6 @@ def ik(model: RobotModel, base_T_flange: np.ndarray, q_ref: np.ndarray | None = 
                        valid=valid)
 
 
-@contextlib.contextmanager
-def _stdout_to_stderr():
-    """Send file descriptor 1 to stderr (C++ ``std::cout`` from ur_analytic_ik included)."""
-    sys.stdout.flush()
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # captured or replaced stdout
-        fd = 1
-    saved = os.dup(fd)
-    try:
-        os.dup2(sys.stderr.fileno() if hasattr(sys.stderr, "fileno") else 2, fd)
-        yield
-    finally:
-        try:
-            import ctypes
-
-            ctypes.CDLL(None).fflush(None)  # flush C stdio before restoring the descriptor
-        except OSError:
-            pass
-        os.dup2(saved, fd)
-        os.close(saved)
-
-
 def ik_ur_analytic(model: RobotModel, base_T_flange: np.ndarray) -> np.ndarray:
     """The ``ur_analytic_ik`` package's solutions, padded to (n, 8, 6) with NaN.
 
@@ -344,7 +319,7 @@ def ik_ur_analytic(model: RobotModel, base_T_flange: np.ndarray) -> np.ndarray:
                                       atol=1e-12):
         raise ValueError(f"ur_analytic_ik has no arm with the DH table of {model.name!r}")
     out = np.full((len(T), 8, 6), np.nan)
-    with _stdout_to_stderr():
+    with native_stdout_to_stderr():  # ur_analytic_ik's C++ std::cout
         for i, Ti in enumerate(T):
             sols = mod.inverse_kinematics(Ti)
             if sols:

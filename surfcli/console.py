@@ -48,14 +48,19 @@ def _progress_disabled() -> bool:
             or not err.is_terminal and os.environ.get("SURFCLI_PROGRESS") != "1")
 
 
+def _bar(disable: bool) -> Progress:
+    """The one look of surfcli's progress bars, on stderr."""
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=err, disable=disable,
+                    transient=False)
+
+
 @contextmanager
 def job_progress(description: str, total: int | None) -> Iterator["_Task"]:
     """The single progress display of a job (``surfcli scan``): one row for the job, and one
     row for each bar a step opens with ``progress`` while it runs."""
     global _job_bar
-    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TimeElapsedColumn(), TimeRemainingColumn(), console=err,
-                   disable=_progress_disabled(), transient=False)
+    bar = _bar(_progress_disabled())
     with bar:
         task_id = bar.add_task(description, total=total)
         _job_bar = bar
@@ -130,9 +135,7 @@ def progress(description: str, total: int | None) -> Iterator["_Task"]:
             job_bar.remove_task(task_id)
         return
     disable = _quiet() or _progress_disabled()
-    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TimeElapsedColumn(), TimeRemainingColumn(), console=err, disable=disable,
-                   transient=False)
+    bar = _bar(disable)
     with bar:
         task_id = bar.add_task(description, total=total)
         yield _Task(bar, task_id)

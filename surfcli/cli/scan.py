@@ -108,11 +108,9 @@ def scan(run_dir, job, rig_name, rig_file, execute, scene_dir, phantom, seed, qu
             if Job.read_state(run) is not None:
                 raise InputError(f"{run.root}: already holds a scan",
                                  hint="continue it with --resume, or choose a new folder")
-            if run.read_manifest().get("job") not in (None, job):
-                raise InputError(f"{run.root}: this run belongs to the "
-                                 f"{run.read_manifest()['job']!r} job, not {job!r}",
-                                 hint="choose a new run directory")
-            if run.read_manifest().get("commands"):
+            manifest = run.read_manifest()
+            run.check_job(manifest, job)
+            if manifest.get("commands"):
                 raise InputError(f"{run.root}: already holds results of other commands",
                                  hint="scan into a new folder")
     if resume and opts.scene:

@@ -208,12 +208,16 @@ class RunDir:
         else:
             rec.finish(0, None)
 
+    def check_job(self, doc: dict[str, Any], job: str) -> None:
+        """Refuse a manifest ``doc`` that another job (``rus`` or ``wound``) has claimed."""
+        if doc.get("job") not in (None, job):
+            raise InputError(f"{self.root}: this run belongs to the {doc['job']!r} job, "
+                             f"not {job!r}", hint="choose a new run directory")
+
     def set_job(self, job: str) -> None:
-        """Claim the run for a job (``rus`` or ``wound``); refuse a run of another job."""
+        """Claim the run for a job; refuse a run of another job (``check_job``)."""
         def claim(doc):
-            if doc.get("job") not in (None, job):
-                raise InputError(f"{self.root}: this run belongs to the {doc['job']!r} job, "
-                                 f"not {job!r}", hint="choose a new run directory")
+            self.check_job(doc, job)
             doc["job"] = job
         self.update_manifest(claim)
 

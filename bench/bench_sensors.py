@@ -8,10 +8,12 @@ typical working distance. A second d435i case is the leg phantom (``make_phantom
 medians; the note adds the process CPU time per frame, which is the better figure when other
 work shares the machine.
 
-The one-thread d435i rows also time the same sensor with its numpy steps
-(``use_kernels=False``: the implementation before the compiled loops of
-``surfcli/rig/sim/kernels.py``, which gives the same frames bit for bit), interleaved in the
-same process, and report the ratio. Run ``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python
+The one-thread d435i rows also time, interleaved in the same process, the same sensor with
+its first hits cast by Open3D's Embree BVH (``SceneRaycaster.primary = "embree"``, the
+reference the issue names; the default projects the triangles, ``surfcli/rig/sim/raster.py``)
+and with Embree and its numpy steps (``use_kernels=False``: the implementation before the
+compiled loops of ``surfcli/rig/sim/kernels.py``), and report the ratios; a row each times
+the first-hit cast alone, both ways. Run ``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python
 bench/bench_sensors.py`` for the rows alone.
 """
 
@@ -55,19 +57,25 @@ def _time(sensor, raycaster, pose, n: int) -> tuple[float, float]:
     return float(np.median(wall)) * 1e3, float(np.median(cpu)) * 1e3
 
 
-def _time_pair(name: str, scene, z: float, n: int) -> dict[str, tuple[float, float]]:
-    """Median wall and CPU ms per frame, one thread, of the sensor with its compiled loops
-    ("fast") and with its numpy steps ("numpy"), frames interleaved so that both see the
-    same machine load."""
+#: The configurations timed side by side: (label, SceneRaycaster.primary, use_kernels).
+#: "fast" is the default; "embree" casts the first hits through Open3D's Embree BVH, as the
+#: issue names it; "numpy" is also the implementation before the compiled loops.
+CONFIGS = (("fast", "raster", True), ("embree", "embree", True), ("numpy", "embree", False))
+
+
+def _time_configs(name: str, scene, z: float, n: int) -> dict[str, tuple[float, float]]:
+    """Median wall and CPU ms per frame, one thread, of the sensor in each of ``CONFIGS``,
+    frames interleaved so that all see the same machine load."""
     from surfcli.geometry.transforms import pose_from_xyz_rpy
     from surfcli.rig.sim.raycast import SceneRaycaster
     from surfcli.rig.sim.sensors import get_sensor
 
     pose = pose_from_xyz_rpy([0.0, 0.0, z])
     runs = {}
-    for label, kernels in (("fast", True), ("numpy", False)):
+    for label, primary, kernels in CONFIGS:
         rc = SceneRaycaster(scene, nthreads=1)
         rc.use_kernels = kernels
+        rc.primary = primary
         s = get_sensor(name)
         s.use_kernels = kernels
         rng = np.random.default_rng(0)
@@ -81,6 +89,34 @@ def _time_pair(name: str, scene, z: float, n: int) -> dict[str, tuple[float, flo
             cpu.append(time.process_time() - c0)
     return {k: (float(np.median(v[3])) * 1e3, float(np.median(v[4])) * 1e3)
             for k, v in runs.items()}
+
+
+def _time_first_hits(scene, z: float, n: int) -> dict[str, tuple[float, float]]:
+    """The first-hit cast alone (``SceneRaycaster._raw_cast``) of one d435i frame, projected
+    triangles against Open3D's ``cast_rays``, one thread, interleaved."""
+    from surfcli.geometry.transforms import pose_from_xyz_rpy
+    from surfcli.rig.sim.raycast import SceneRaycaster
+    from surfcli.rig.sim.sensors import get_sensor
+
+    T = pose_from_xyz_rpy([0.0, 0.0, z])
+    s = get_sensor("d435i")
+    rays = s._rays(T)
+    pin = (s.K, np.linalg.inv(T), s.width, s.height)
+    rc = SceneRaycaster(scene, nthreads=1)
+    out = {}
+    for label in ("raster", "embree"):
+        rc.primary = label
+        rc._raw_cast(rays, pin)
+        out[label] = ([], [])
+    for _ in range(n):
+        for label, (wall, cpu) in out.items():
+            rc.primary = label
+            t0, c0 = time.perf_counter(), time.process_time()
+            rc._raw_cast(rays, pin)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+    return {k: (float(np.median(w)) * 1e3, float(np.median(c)) * 1e3)
+            for k, (w, c) in out.items()}
 
 
 def run() -> list[dict]:
@@ -98,13 +134,23 @@ def run() -> list[dict]:
              "a table and a 40k-triangle cylinder"),
             ("d435i 848x480 frame render, leg phantom (1 thread)", make_phantom("leg", 0), 0.55,
              "the leg phantom (seed 0, 100k triangles)")):
-        t = _time_pair("d435i", sc, z, 20)
-        (wall, cpu), (rwall, rcpu) = t["fast"], t["numpy"]
+        t = _time_configs("d435i", sc, z, 20)
+        (wall, cpu), (ewall, ecpu), (rwall, rcpu) = t["fast"], t["embree"], t["numpy"]
         rows.append({"name": label, "value": round(wall, 1), "unit": "ms", "target": "< 50 ms",
-                     "reference": round(rwall, 1), "ratio": round(rwall / wall, 2),
-                     "note": f"median of 20{note_k}; CPU {cpu:.1f} ms/frame; numpy steps "
-                             f"(same frames) {rwall:.1f} ms, CPU {rcpu:.1f} ms, interleaved; "
+                     "reference": round(ewall, 1), "ratio": round(ewall / wall, 2),
+                     "note": f"median of 20{note_k}; CPU {cpu:.1f} ms/frame; interleaved with "
+                             f"the first hits cast by Open3D's Embree {ewall:.1f} ms "
+                             f"(CPU {ecpu:.1f}, {ewall / wall:.2f}x) and with Embree and the "
+                             f"numpy steps {rwall:.1f} ms (CPU {rcpu:.1f}, {rwall / wall:.2f}x); "
                              f"camera {z} m above {what}"})
+        h = _time_first_hits(sc, z, 20)
+        (rw, rcp), (ew, ecp) = h["raster"], h["embree"]
+        rows.append({"name": label.replace("frame render", "first hits only"),
+                     "value": round(rw, 1), "unit": "ms", "target": "",
+                     "reference": round(ew, 1), "ratio": round(ew / rw, 2),
+                     "note": f"median of 20; projected triangles (surfcli/rig/sim/raster.py) "
+                             f"CPU {rcp:.1f} ms vs Open3D cast_rays {ew:.1f} ms (CPU "
+                             f"{ecp:.1f}), {ew / rw:.2f}x, interleaved"})
     cases = [("d435i 848x480 frame render (default threads)", "d435i", {}, 0, 0.5, 20,
               "< 50 ms"),
              ("phoxi-m 1032x772 frame render (1 thread)", "phoxi-m", {}, 1, 0.65, 10, ""),

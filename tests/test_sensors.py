@@ -416,3 +416,139 @@ def test_compiled_incidence_equals_numpy_including_misses(box_rc):
     assert np.array_equal(a.cos_incidence, b.cos_incidence)
     assert np.array_equal(a.normal, b.normal)
     assert np.all(a.cos_incidence[:1000] == 0) and np.all(a.normal[:1000] == 0)
+
+
+# -- the projected first hits (surfcli/rig/sim/raster.py) against Embree ----------------------
+
+
+def _first_hits_both(rc: SceneRaycaster, T: np.ndarray, name: str = "d435i"):
+    s = get_sensor(name)
+    rays = s._rays(T)
+    pin = (s.K, np.linalg.inv(T), s.width, s.height)
+    rc.primary = "raster"
+    a = {k: v.copy() for k, v in rc._raw_cast(rays, pin).items()}
+    # The raster's own hits are consistent: the barycentric point is the ray's point at t.
+    hit = np.flatnonzero(np.isfinite(a["t_hit"]))[::97]
+    gtri = rc._tri_offset[rc._mesh_of(a["geometry_ids"][hit])] + \
+        a["primitive_ids"][hit].astype(np.int64)
+    V = np.concatenate([m.vertices for m in rc.scene.meshes])[rc._tris[gtri]]
+    u, v = a["primitive_uvs"][hit, :1], a["primitive_uvs"][hit, 1:]
+    p_uv = (1 - u - v) * V[:, 0] + u * V[:, 1] + v * V[:, 2]
+    p_t = rays[hit, :3] + a["t_hit"][hit, None] * rays[hit, 3:]
+    assert np.abs(p_uv - p_t).max() < 5e-6
+    rc.primary = "embree"
+    try:
+        b = {k: v.copy() for k, v in rc._raw_cast(rays, pin).items()}
+    finally:
+        rc.primary = "raster"
+    return a, b
+
+
+def _assert_same_first_hits(a, b):
+    n = len(a["t_hit"])
+    ha, hb = np.isfinite(a["t_hit"]), np.isfinite(b["t_hit"])
+    assert (ha != hb).sum() <= 1e-4 * n  # only rays through a silhouette edge may differ
+    both = ha & hb
+    same = both & (a["primitive_ids"] == b["primitive_ids"]) \
+        & (a["geometry_ids"] == b["geometry_ids"])
+    assert (both & ~same).sum() <= 1e-3 * both.sum()  # shared edges: either triangle
+    ta, tb = a["t_hit"][same], b["t_hit"][same]
+    assert np.all(np.abs(ta - tb) <= 1e-5 * tb)  # Embree's float32 rounding
+    # Barycentrics of tiny triangles carry Embree's float32 error divided by their size.
+    assert np.abs(a["primitive_uvs"][same] - b["primitive_uvs"][same]).max() < 1e-2
+    assert np.abs(a["primitive_normals"][same] - b["primitive_normals"][same]).max() < 1e-3
+    assert np.all(a["geometry_ids"][~ha] == 0xFFFFFFFF)
+    assert np.all(a["primitive_ids"][~ha] == 0xFFFFFFFF)
+    assert np.all(a["primitive_uvs"][~ha] == 0) and np.all(a["primitive_normals"][~ha] == 0)
+    for k in a:
+        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+    return both.mean()
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed: Embree only")
+@pytest.mark.parametrize("xyz,rpy", [((0.03, -0.02, 0.5), None), ((0.02, 0.01, 0.3),
+                                     (0.3, -0.2, 0.5)), ((0.0, 0.1, 0.12), (1.2, 0.0, 0.0))])
+def test_projected_first_hits_are_embrees_on_the_box_scene(xyz, rpy):
+    a, b = _first_hits_both(_mixed_scene(), pose_from_xyz_rpy(list(xyz), rpy))
+    assert _assert_same_first_hits(a, b) > 0.5
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed: Embree only")
+def test_projected_first_hits_are_embrees_on_phantoms():
+    from surfcli.rig.sim.phantoms import make_phantom
+
+    leg = SceneRaycaster(make_phantom("leg", 0))
+    _assert_same_first_hits(*_first_hits_both(leg, down(0.55)))
+    _assert_same_first_hits(*_first_hits_both(leg, pose_from_xyz_rpy([0.05, 0.1, 0.4],
+                                                                      (0.4, 0.2, 1.0))))
+    wound = SceneRaycaster(make_phantom("wound-pressure", 0))
+    c = np.mean(np.concatenate([m.vertices for m in wound.scene.meshes
+                                if m.role == "wound"]), axis=0)
+    from surfcli.geometry.transforms import look_at
+
+    T = look_at(c + [0.0, -0.3, 0.55], c, up=(0.0, 1.0, 0.0))
+    assert _assert_same_first_hits(*_first_hits_both(wound, T, "phoxi-m")) > 0.5
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed: Embree only")
+def test_projected_first_hits_of_a_triangle_reaching_behind_the_camera():
+    # A tilted camera 5 cm above a 6 m plane: the plane's triangles have corners behind the
+    # camera, so they have no bounded image and every pixel's ray is tested.
+    rc = plane_scene()
+    T = pose_from_xyz_rpy([0.0, 0.0, 0.05], (1.3, 0.0, 0.0))
+    cam = np.linalg.inv(T)
+    z = (rc.scene.meshes[0].vertices @ cam[:3, :3].T + cam[:3, 3])[:, 2]
+    assert (z < 0).any() and (z > 0).any()
+    a, b = _first_hits_both(rc, T)
+    hit = _assert_same_first_hits(a, b)
+    assert 0.2 < hit < 0.9  # the horizon crosses the image
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed: Embree only")
+def test_projected_first_hits_known_plane_depth():
+    rc = plane_scene()
+    s = get_sensor("d435i")
+    T = down(0.5, 0.01, -0.02)
+    h = rc.cast_rays(s._rays(T), pinhole=(s.K, np.linalg.inv(T), s.width, s.height))
+    assert np.all(h.mesh_index == 0)
+    assert np.abs(h.t - 0.5).max() < 1e-6  # directions have camera z = 1: t is the depth
+    assert np.allclose(np.abs(h.normal[:, 2]), 1.0)
+    with pytest.raises(ValueError, match="rays must be"):
+        rc._raw_cast(s._rays(T)[:-1], (s.K, np.linalg.inv(T), s.width, s.height))
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed: Embree only")
+def test_frames_with_projected_or_embree_first_hits_agree():
+    T = pose_from_xyz_rpy([0.03, -0.02, 0.45], (0.2, -0.1, 0.3))
+    fa, fb = _mixed_scene(), _mixed_scene()
+    fb.primary = "embree"
+    s = get_sensor("d435i")
+    a = s.render(fa, T, np.random.default_rng(3))
+    b = s.render(fb, T, np.random.default_rng(3))
+    va, vb = a.depth_m > 0, b.depth_m > 0
+    assert (va != vb).mean() < 1e-3
+    both = va & vb
+    assert np.quantile(np.abs(a.depth_m[both] - b.depth_m[both]), 0.999) < 1e-5
+
+
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed: Embree only")
+def test_back_faces_of_closed_meshes_are_culled_only_from_outside():
+    from surfcli.rig.sim.raster import _closed_orientation
+
+    box = box_mesh(size=0.2, center=(0.0, 0.0, 0.102))  # floor 2 mm above the table
+    assert _closed_orientation(box.triangles, box.vertices) == 1.0
+    assert _closed_orientation(box.triangles[:, ::-1], box.vertices) == -1.0
+    assert _closed_orientation(box.triangles[:-1], box.vertices) == 0.0  # a hole
+    assert _closed_orientation(plane_mesh().triangles, plane_mesh().vertices) == 0.0
+    rc = SceneRaycaster(Scene("box", [plane_mesh(role="table"), box]))
+    # From outside, above: the box's top at z = 0.202 (front faces only are drawn).
+    a, b = _first_hits_both(rc, down(0.5))
+    _assert_same_first_hits(a, b)
+    assert np.isclose(np.nanmin(np.where(np.isfinite(a["t_hit"]), a["t_hit"], np.nan)), 0.298,
+                      atol=1e-6)
+    # From inside the box: its inside (floor at z = 0.002) is what the camera sees.
+    a, b = _first_hits_both(rc, down(0.15))
+    _assert_same_first_hits(a, b)
+    assert np.all(np.isfinite(a["t_hit"]))
+    centre = (240 * 848 + 424)
+    assert abs(a["t_hit"][centre] - 0.148) < 1e-6 and a["geometry_ids"][centre] == 1

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from surfcli.rig.sim import kernels
+from surfcli.rig.sim import kernels, raster
 from surfcli.rig.sim.scene import Scene
 
 # Rays that pass a transparent surface restart this far (metres) beyond it, so the new cast
@@ -150,6 +150,13 @@ class SceneRaycaster:
     #: results; False selects the numpy steps, which tests compare against).
     use_kernels: bool = True
 
+    #: How :meth:`cast_rays` finds a pinhole camera's first hits (when the caller says the
+    #: rays are one): ``"raster"`` projects the triangles (``surfcli.rig.sim.raster``, needs
+    #: numba; 5-10x faster on one core), ``"embree"`` casts them through Open3D's BVH. Both
+    #: give the same hits up to float32 rounding; transparent layers and every other cast
+    #: go through Embree.
+    primary: str = "raster"
+
     def __init__(self, scene: Scene, nthreads: int = 0):
         import open3d as o3d
 
@@ -157,6 +164,7 @@ class SceneRaycaster:
         self.scene = scene
         self.nthreads = int(nthreads)
         self._rc = o3d.t.geometry.RaycastingScene()
+        self._raster = None
         n_tri, n_vert = [], []
         gid_to_mesh = []
         for i, m in enumerate(scene.meshes):
@@ -172,6 +180,7 @@ class SceneRaycaster:
         self._gid_to_mesh = np.full(max_gid + 2, -1, dtype=np.int32)  # last slot: a miss
         for g, i in gid_to_mesh:
             self._gid_to_mesh[g] = i
+        self._mesh_gid = [g for g, _ in gid_to_mesh]  # in mesh order
         # Offsets of each mesh's triangles in the concatenated arrays; last entry: a miss.
         self._tri_offset = np.concatenate(([0], np.cumsum(n_tri)[:-1], [0])).astype(np.int32)
         vert_offset = np.concatenate(([0], np.cumsum(n_vert)))[:-1]
@@ -213,7 +222,15 @@ class SceneRaycaster:
 
     # -- casting ----------------------------------------------------------------------------
 
-    def _raw_cast(self, rays: np.ndarray) -> dict[str, np.ndarray]:
+    def _raw_cast(self, rays: np.ndarray, pinhole: tuple | None = None
+                  ) -> dict[str, np.ndarray]:
+        if pinhole is not None and self.primary == "raster" and raster.HAVE_NUMBA:
+            if self._raster is None:
+                self._raster = raster.PinholeRaster(
+                    [m.vertices for m in self.scene.meshes],
+                    [m.triangles for m in self.scene.meshes],
+                    self._mesh_gid)
+            return self._raster.cast(rays, *pinhole)
         t = self._o3d.core.Tensor.from_numpy(rays)
         out = self._rc.cast_rays(t, nthreads=self.nthreads)
         return {k: v.numpy() for k, v in out.items()}
@@ -256,7 +273,8 @@ class SceneRaycaster:
         return self.cast_rays(self._rays(origins, directions), rng, max_layers=max_layers)
 
     def cast_rays(self, rays: np.ndarray, rng: np.random.Generator | None = None, *,
-                  max_layers: int = 4, direction_norm: np.ndarray | None = None) -> RayHits:
+                  max_layers: int = 4, direction_norm: np.ndarray | None = None,
+                  pinhole: tuple | None = None) -> RayHits:
         """:meth:`cast` for rays already packed as Open3D wants them.
 
         Parameters
@@ -267,12 +285,16 @@ class SceneRaycaster:
             ``|d|`` per ray when the caller knows it (saves computing it).
         rng, max_layers
             As for :meth:`cast`.
+        pinhole : (K, cam_T_scene, width, height), optional
+            The rays are this pinhole camera's pixel rays (one origin, row-major, as
+            ``TriangulationSensor._rays`` builds them): the first hits may then be found by
+            projecting the triangles (see :attr:`primary`).
         """
         rays = np.ascontiguousarray(rays, dtype=np.float32)
         if rays.ndim != 2 or rays.shape[1] != 6:
             raise ValueError("rays must be (n, 6)")
         n = len(rays)
-        r = self._raw_cast(rays)
+        r = self._raw_cast(rays, pinhole)
         t, gid, prim = r["t_hit"], r["geometry_ids"], r["primitive_ids"]
         uv, nrm = r["primitive_uvs"], r["primitive_normals"]
         layers = np.zeros(n, dtype=np.int8)

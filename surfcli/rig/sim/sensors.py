@@ -340,7 +340,8 @@ class TriangulationSensor:
             raise ValueError("base_T_cam must be (4, 4)")
         h, w = self.height, self.width
         rays = self._rays(T)
-        hits = raycaster.cast_rays(rays, rng, direction_norm=self._dir_norm)
+        hits = raycaster.cast_rays(rays, rng, direction_norm=self._dir_norm,
+                                   pinhole=(self.K, np.linalg.inv(T), w, h))
         if self._fast():
             return self._render_fast(raycaster, T, hits, rng)
         z = hits.t  # (n,) depth along the optical axis (dirs have camera z = 1)

@@ -48,3 +48,20 @@ class SafetyError(SurfcliError):
     """Refused for safety, or the hardware is missing (exit code 3)."""
 
     exit_code = 3
+
+
+def interrupt_in(exc: BaseException) -> KeyboardInterrupt | None:
+    """The ``KeyboardInterrupt`` (Ctrl-C, or SIGTERM turned into one) hidden in ``exc``.
+
+    A signal that arrives while a numba-compiled function runs has its handler run while
+    numba boxes the function's results; the handler's exception then surfaces as a
+    ``SystemError`` ("returned a result with an exception set") whose cause chain holds
+    it. Returns that interrupt, or None when ``exc`` is not such a ``SystemError``."""
+    seen = 0
+    e: BaseException | None = exc
+    while isinstance(e, SystemError) and seen < 16:
+        nxt = e.__cause__ or e.__context__
+        if isinstance(nxt, KeyboardInterrupt):
+            return nxt
+        e, seen = nxt, seen + 1
+    return None

@@ -260,3 +260,33 @@ def test_atomic_writes_get_the_umask_mode_not_mkstemps_0600(tmp_path):
     finally:
         os.umask(old)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+
+
+def test_a_signal_during_compiled_code_is_an_interrupt(tmp_path):
+    """numba boxes its results after a signal handler ran: the interrupt arrives as a
+    SystemError caused by it. The manifest records an interruption and the interrupt is
+    re-raised as itself."""
+    import pytest as _pytest
+
+    from surfcli.errors import interrupt_in
+    from surfcli.runs.rundir import RunDir
+
+    class Stop(KeyboardInterrupt):
+        pass
+
+    def compiled():
+        try:
+            raise Stop("signal SIGTERM")
+        except Stop as ki:
+            raise SystemError("CPUDispatcher returned a result with an exception set") from ki
+
+    with _pytest.raises(SystemError) as info:
+        compiled()
+    assert isinstance(interrupt_in(info.value), Stop)
+    assert interrupt_in(SystemError("plain")) is None and interrupt_in(ValueError()) is None
+    run = RunDir(tmp_path / "run")
+    with _pytest.raises(Stop):
+        with run.record("capture"):
+            compiled()
+    rec = run.read_manifest()["commands"][-1]
+    assert rec["exit_status"] == 130 and rec["error"] == "interrupted", rec

@@ -64,7 +64,7 @@ def cli() -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the group and map failures to exit codes."""
-    from surfcli.errors import SurfcliError
+    from surfcli.errors import SurfcliError, interrupt_in
 
     _results_only_on_stdout()
     try:
@@ -85,6 +85,8 @@ def main(argv: list[str] | None = None) -> None:
     except BrokenPipeError:
         sys.exit(0)
     except Exception as exc:  # noqa: BLE001 - a bug: one line, traceback on request
+        if interrupt_in(exc) is not None:  # a signal during compiled code
+            _interrupted(interrupt_in(exc))
         if os.environ.get("SURFCLI_DEBUG"):
             raise
         _error(f"internal error: {type(exc).__name__}: {exc} (a bug in surfcli; rerun with "

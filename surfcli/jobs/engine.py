@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from surfcli.errors import InputError, SurfcliError
+from surfcli.errors import InputError, SurfcliError, interrupt_in
 from surfcli.runs.jsonio import read_json, write_json
 from surfcli.runs.rundir import RunDir, invoked_as, sha256_file
 
@@ -114,6 +114,10 @@ def invoke(command: str, args: list[str], quiet: bool = True) -> None:
             if isinstance(exc.__context__, KeyboardInterrupt):
                 raise exc.__context__ from None
             raise KeyboardInterrupt() from None
+        except SystemError as exc:  # a signal during compiled code (errors.interrupt_in)
+            if interrupt_in(exc) is None:
+                raise
+            raise interrupt_in(exc) from None
         except click.exceptions.Exit as exc:
             if exc.exit_code:
                 raise SurfcliError(f"step 'surfcli {command}' exited with {exc.exit_code}")
@@ -224,6 +228,16 @@ class Job:
                 self.status = "interrupted"
                 self._save_quietly()
                 raise
+            except SystemError as exc:
+                if interrupt_in(exc) is None:
+                    st.status, st.error = "failed", str(exc)
+                    self.status = "failed"
+                    self._save_quietly()
+                    raise
+                st.status, st.error = "interrupted", "interrupted by a signal"
+                self.status = "interrupted"
+                self._save_quietly()
+                raise interrupt_in(exc) from None
             except BaseException as exc:
                 st.status, st.error = "failed", str(exc)
                 self.status = "failed"

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from surfcli import __version__
-from surfcli.errors import InputError, SurfcliError
+from surfcli.errors import InputError, SurfcliError, interrupt_in
 from surfcli.runs.jsonio import dumps, read_json, write_json
 
 MANIFEST = "run.json"
@@ -201,6 +201,13 @@ class RunDir:
         except KeyboardInterrupt:
             rec.finish(130, "interrupted")
             raise
+        except SystemError as exc:
+            ki = interrupt_in(exc)
+            if ki is None:
+                rec.finish(1, f"{type(exc).__name__}: {exc}")
+                raise
+            rec.finish(130, "interrupted")
+            raise ki from None
         except BaseException as exc:
             rec.finish(getattr(exc, "code", 1) if isinstance(exc, SystemExit) else 1,
                        f"{type(exc).__name__}: {exc}")

@@ -9,7 +9,11 @@ scoring + reachability of 1,000 candidate poses, and planning one view (classifi
 hypotheses, scoring, reachability) on a 1M-point cloud. CPU time is reported next to wall
 time (the machine is shared).
 
-Run: .venv/bin/python bench/run.py --only nbv (all rows, ~3 min);
+The oracle rows: greedy and exact (MILP) maximum coverage of the reachable-visible wound
+with 1..8 of the discretised hemisphere views, and the fewest of them for 99 %.
+
+Run: .venv/bin/python bench/run.py --only nbv --out docs/benchmarks.md (all rows: 86 s at
+load 1.2 before the exact oracle; 343 s at load 6 with it, the oracle ~100 s of that);
 .venv/bin/python bench/bench_nbv.py (only the two speed rows, ~30 s).
 """
 
@@ -109,8 +113,37 @@ def _baseline(res, rig, cfg, kind: str, n: int, seed: int = 0):
     return out
 
 
+def _exact_rows(tag: str, ex: dict, k: int, reachable: int, tried: int) -> list[dict]:
+    """The exact oracle's rows (``surfcli.nbv.evaluation.exact_oracle``)."""
+    rows = ex["exact"]
+    r = rows[min(k, len(rows)) - 1]
+    curve = ", ".join(f"{100 * q['share']:.2f}" + ("" if q["optimal"] else
+                                                   f" (<= {100 * q['bound']:.2f})")
+                      for q in rows)
+    st = ("all proven optimal" if all(q["optimal"] for q in rows) else
+          "not all proven: " + "; ".join(f"k={q['k']} {q['status']}" for q in rows
+                                          if not q["optimal"]))
+    mv = ex["min_views"]
+    share = 100 * ex["share_target"]
+    return [
+        {"name": f"nbv {tag} exact bound: best {k} views (MILP)", "unit": "%",
+         "value": round(100 * r["share"], 2), "target": "bound",
+         "note": f"max coverage of the reachable-visible wound on true visibility (as the "
+                 f"greedy row), MILP (scipy milp / HiGHS, gap 0) over the {reachable} "
+                 f"reachable of {tried} hemisphere views, a discretisation: a bound for that "
+                 f"candidate set, not for arbitrary poses; {ex['samples']} samples merged "
+                 f"into {ex['elements']} visibility signatures; k=1..{len(rows)}: {curve}; "
+                 f"{st}; {ex['seconds']:.0f} s"},
+        {"name": f"nbv {tag} views needed for {share:.0f} % (MILP)", "unit": "views",
+         "value": mv["views"], "target": f"<={k}",
+         "note": f"fewest of the same candidate views that see >= {share:.0f} % of the "
+                 f"reachable-visible wound on true visibility: {mv['status']}, proven lower "
+                 f"bound {mv['lower_bound']}, sees {100 * mv['share']:.2f} %"}]
+
+
 def _loop_rows(kind: str, robot: str, sensor: str, target_views: str, baselines: bool):
-    from surfcli.nbv.evaluation import evaluate_nbv
+    from surfcli.nbv.evaluation import (NbvEvalConfig, evaluate_nbv, reachable_visible,
+                                        wound_samples)
     from surfcli.nbv.loop import NbvConfig, run_nbv
 
     sc, rig = _setup(kind, robot, sensor)
@@ -127,8 +160,13 @@ def _loop_rows(kind: str, robot: str, sensor: str, target_views: str, baselines:
         return rows
     reach = _reach(rig)
     mn = _min_nb(rig, cfg)
+    ecfg = NbvEvalConfig(exact_max_views=8)
+    G, N = wound_samples(sc, ecfg.gt_samples)
+    rv = reachable_visible(sc, G, N, reach.check, rig.base_T_scene, rig.camera.sensor,
+                           cfg.d_rec(), ecfg)
     ev = evaluate_nbv(res, sc, rig.base_T_scene, reach.check, rig.camera.sensor, cfg.d_rec(),
-                      mn)
+                      mn, ecfg, reachable=rv)
+    k_target = int(target_views.replace("<=", "").split("-")[-1])
     rows += [
         {"name": f"nbv {tag} coverage, reachable-visible wound", "unit": "%",
          "value": round(100 * ev["coverage_dense_reachable"], 2), "target": ">=99",
@@ -141,7 +179,10 @@ def _loop_rows(kind: str, robot: str, sensor: str, target_views: str, baselines:
                                      2) if ev["greedy"] else 0.0,
          "target": "bound",
          "note": "greedy set cover of the reachable-visible wound on true visibility, 1..8 "
-                 "views: " + ", ".join(f"{100 * g:.1f}" for g in ev["greedy"])},
+                 "views (a lower bound on the best such views): "
+                 + ", ".join(f"{100 * g:.1f}" for g in ev["greedy"])},
+        *(_exact_rows(tag, ev["oracle_exact"], k_target, ev["reachable"], ev["views"])
+          if "oracle_exact" in ev else []),
         {"name": f"nbv {tag} coverage, whole wound", "unit": "%",
          "value": round(100 * ev["coverage_dense_all"], 2), "target": "report",
          "note": f"'a point within 2 mm': {100 * ev['coverage_2mm_all']:.2f} %"},
@@ -158,7 +199,7 @@ def _loop_rows(kind: str, robot: str, sensor: str, target_views: str, baselines:
         for b in ("semicircle", "random"):
             br = _baseline(res, rig, cfg, b, n)
             e = evaluate_nbv(br, sc, rig.base_T_scene, reach.check, rig.camera.sensor,
-                             cfg.d_rec(), mn)
+                             cfg.d_rec(), mn, ecfg, reachable=rv)
             rows.append({"name": f"nbv {tag} {b} ({len(br.cycles)} views) coverage, "
                                  f"reachable-visible", "unit": "%",
                          "value": round(100 * e["coverage_dense_reachable"], 2),

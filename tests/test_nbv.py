@@ -404,3 +404,99 @@ def test_nbv_pressure_stops_by_itself_within_five_views(pressure):
                       mn, NbvEvalConfig(gt_samples=10000, azimuths=12, polar_step_deg=20))
     assert ev["mean_mm"] <= 0.15 and ev["lt_05"] >= 0.9875, ev
     assert ev["coverage_dense_reachable"] > 0.7, ev  # regression guard, target not met
+
+
+# -- exact oracle (MILP) -------------------------------------------------------------------
+
+def _classic_greedy_trap():
+    """Six samples; views A = {0,1,2}, B = {3,4,5} and the big middle C = {1,2,3,4}.
+    Greedy takes C first and then sees 5 with 2 views; A + B see all 6."""
+    M = np.zeros((3, 6), bool)
+    M[0, [0, 1, 2]] = True
+    M[1, [3, 4, 5]] = True
+    M[2, [1, 2, 3, 4]] = True
+    return M
+
+
+def test_exact_max_coverage_beats_greedy_on_the_classic_trap():
+    from surfcli.nbv.evaluation import exact_oracle, max_coverage_exact
+
+    M = _classic_greedy_trap()
+    cov = np.zeros(6, bool)
+    for _ in range(2):  # greedy, as reachable_visible does it
+        cov |= M[int(np.argmax((M & ~cov).sum(axis=1)))]
+    assert cov.sum() == 5
+    for enum in (0, 2):  # the MILP and the enumeration
+        r = max_coverage_exact(M, 2, enumerate_up_to=enum)
+        assert r.optimal and sorted(r.views.tolist()) == [0, 1] and r.share == 1.0, r
+    r = max_coverage_exact(M, 1, enumerate_up_to=0)
+    assert r.optimal and r.views.tolist() == [2] and abs(r.share - 4 / 6) < 1e-12
+    ex = exact_oracle(M, 3, 1.0)
+    assert [round(q["share"], 6) for q in ex["exact"]] == [round(4 / 6, 6), 1.0, 1.0]
+    assert ex["min_views"]["views"] == 2 and ex["min_views"]["optimal"]
+
+
+def test_exact_min_views_for_a_share():
+    from surfcli.nbv.evaluation import min_views_exact
+
+    M = _classic_greedy_trap()
+    assert min_views_exact(M, 1.0).k == 2  # greedy needs 3 (C, then A, then B)
+    assert min_views_exact(M, 0.6).k == 1  # C sees 4/6
+    r = min_views_exact(M, 0.8)
+    assert r.k == 2 and r.optimal and r.bound == 2 and r.share >= 0.8
+    # weights: sample 0 heavy, so A alone meets 60 %
+    w = np.array([10.0, 1, 1, 1, 1, 1])
+    r = min_views_exact(M, 0.6, weights=w)
+    assert r.k == 1 and r.views.tolist() == [0]
+
+
+def test_exact_signature_collapse_keeps_the_optimum():
+    """Weighted signatures give the optimum of the uncollapsed matrix (MILP forced) and of
+    brute force over every k-set, with duplicated samples, dominated and equal views."""
+    from itertools import combinations
+
+    from surfcli.nbv.evaluation import collapse_signatures, max_coverage_exact
+
+    rng = np.random.default_rng(3)
+    base = rng.random((7, 12)) < 0.35
+    M = np.hstack([base, base[:, :5], base[:, :2]])  # repeated columns
+    M = np.vstack([M, M[0] & M[1], M[3]])  # a dominated view and a copy
+    w = rng.uniform(0.5, 2.0, M.shape[1])
+    U, W = collapse_signatures(M, w)
+    assert U.shape[1] < M.any(axis=0).sum() and abs(W.sum() - w[M.any(axis=0)].sum()) < 1e-9
+    tot = w[M.any(axis=0)].sum()
+    for k in (1, 2, 3, 4):
+        brute = max(w[M[list(c)].any(axis=0)].sum() for c in combinations(range(len(M)), k))
+        a = max_coverage_exact(M, k, w, collapse=True, enumerate_up_to=0)
+        b = max_coverage_exact(M, k, w, collapse=False, enumerate_up_to=0)
+        assert a.optimal and b.optimal
+        assert abs(a.share - brute / tot) < 1e-9 and abs(b.share - brute / tot) < 1e-9, k
+        assert abs(a.bound - a.share) < 1e-6
+        if k <= 2:
+            c = max_coverage_exact(M, k, w)
+            assert abs(c.share - brute / tot) < 1e-9 and c.status.startswith("optimal")
+
+
+def test_exact_oracle_rejects_malformed_input():
+    from surfcli.nbv.evaluation import (collapse_signatures, exact_oracle, max_coverage_exact,
+                                        min_views_exact)
+
+    M = _classic_greedy_trap()
+    with pytest.raises(ValueError, match="non-empty"):
+        max_coverage_exact(np.zeros((0, 5), bool), 1)
+    with pytest.raises(ValueError, match="non-empty"):
+        min_views_exact(np.zeros((3, 0), bool))
+    with pytest.raises(ValueError, match="2-D"):
+        collapse_signatures(np.ones(6, bool))
+    with pytest.raises(ValueError, match="one entry per sample"):
+        max_coverage_exact(M, 1, weights=np.ones(5))
+    with pytest.raises(ValueError, match="non-negative"):
+        max_coverage_exact(M, 1, weights=-np.ones(6))
+    with pytest.raises(ValueError, match="boolean"):
+        max_coverage_exact(M * 2.5, 1)
+    with pytest.raises(ValueError, match="positive integer"):
+        max_coverage_exact(M, 0)
+    with pytest.raises(ValueError, match="share"):
+        min_views_exact(M, 1.5)
+    with pytest.raises(ValueError, match="no view sees"):
+        exact_oracle(np.zeros((2, 4), bool), 2)

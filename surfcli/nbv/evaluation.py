@@ -52,6 +52,13 @@ class NbvEvalConfig:
     ``grazing_max_deg`` (75) a view still returns some points, too few for Alg. 2's density:
     a frontal phoxi-m view at 650 mm gives ~40 points per 2 mm disc, n_thr is 15, and
     ``40 cos(i)`` with the dropout leaves the grazing band below it."""
+    exact_max_views: int = 0
+    """When > 0, also the exact oracle (``exact_oracle``, MILP): the best 1..this many views
+    and the fewest views for ``exact_share``; 0 (the default) skips it (seconds to a
+    minute per configuration)."""
+    exact_share: float = 0.99
+    exact_time_limit_s: float = 30.0
+    """HiGHS time limit per maximum-coverage solve (twice this for the fewest views)."""
 
 
 def align_to_reference(points: np.ndarray, meshes, config: NbvEvalConfig | None = None,
@@ -159,10 +166,13 @@ def reachable_visible(scene, samples: np.ndarray, normals: np.ndarray, reach_che
                       base_T_scene: np.ndarray, sensor, distance_m: float,
                       config: NbvEvalConfig | None = None) -> tuple[np.ndarray, dict]:
     """(n,) bool: wound samples some reachable view can see, and a summary (views tried,
-    reachable, and the greedy oracle: the share of them the best 1..8 views by greedy set
-    cover on the ground-truth visibility would see)."""
+    reachable, and the greedy oracle: the share of them 1..8 views chosen by greedy set
+    cover on the ground-truth visibility see; a lower bound on the best such views. With
+    ``config.exact_max_views`` also ``"oracle_exact"``, the exact optimum by MILP, an upper
+    bound for any choice among these candidate views)."""
+    cfg = config or NbvEvalConfig()
     views, M, n_dirs = visibility_matrix(scene, samples, normals, reach_check, base_T_scene,
-                                         sensor, distance_m, config)
+                                         sensor, distance_m, cfg)
     seen = M.any(axis=0)
     cov = np.zeros(len(samples), bool)
     greedy = []
@@ -170,12 +180,22 @@ def reachable_visible(scene, samples: np.ndarray, normals: np.ndarray, reach_che
         i = int(np.argmax((M & ~cov).sum(axis=1)))
         cov |= M[i]
         greedy.append(round(float(cov[seen].mean()) if seen.any() else 0.0, 4))
-    return seen, {"views": int(n_dirs), "reachable": int(len(views)), "greedy": greedy}
+    info = {"views": int(n_dirs), "reachable": int(len(views)), "greedy": greedy}
+    if cfg.exact_max_views > 0 and seen.any():
+        # samples are uniform by area, so counts are the area weights the shares use
+        info["oracle_exact"] = exact_oracle(M, cfg.exact_max_views, cfg.exact_share,
+                                            time_limit_s=cfg.exact_time_limit_s,
+                                            greedy=greedy)
+    return seen, info
 
 
 def evaluate_nbv(res, scene, base_T_scene: np.ndarray, reach_check, sensor, distance_m: float,
-                 min_neighbours: int, config: NbvEvalConfig | None = None) -> dict:
-    """All figures of one NBV run (``NbvResult``) against the phantom ``scene``."""
+                 min_neighbours: int, config: NbvEvalConfig | None = None,
+                 reachable: tuple[np.ndarray, dict] | None = None) -> dict:
+    """All figures of one NBV run (``NbvResult``) against the phantom ``scene``.
+    ``reachable``: the ``reachable_visible`` answer for this scene, rig and config (the
+    same for every run on it: the bench passes it to its baselines instead of ray casting
+    the hemisphere again)."""
     from scipy.spatial import cKDTree
 
     from surfcli.evaluation.accuracy import EvalConfig, evaluate_cloud
@@ -204,8 +224,12 @@ def evaluate_nbv(res, scene, base_T_scene: np.ndarray, reach_check, sensor, dist
     dense = cnt >= min_neighbours
     dn, _ = cKDTree(fin).query(G, k=1, workers=-1)
     near = dn < cfg.near_tau_m
-    rv, info = reachable_visible(scene, G, N, reach_check, base_T_scene, sensor, distance_m,
-                                 cfg)
+    if reachable is None:
+        reachable = reachable_visible(scene, G, N, reach_check, base_T_scene, sensor,
+                                      distance_m, cfg)
+    rv, info = reachable
+    if len(rv) != len(G):
+        raise ValueError(f"reachable: {len(rv)} samples, the evaluation has {len(G)}")
     share = lambda m, den: float(np.mean(m[den])) if den.any() else float("nan")  # noqa: E731
     allm = np.ones(len(G), bool)
     return {"mean_mm": 1000 * float(d.mean()), "std_mm": 1000 * float(d.std()),
@@ -216,3 +240,260 @@ def evaluate_nbv(res, scene, base_T_scene: np.ndarray, reach_check, sensor, dist
             "coverage_dense_reachable": share(dense, rv),
             "coverage_2mm_all": share(near, allm), "coverage_2mm_reachable": share(near, rv),
             "reachable_visible_share": float(rv.mean()), **info}
+
+
+# -- exact oracle: maximum coverage with k views, fewest views for a share (MILP) ----------
+
+@dataclass
+class CoverResult:
+    """An exact (or time-limited) solution of a coverage MILP over candidate views.
+
+    ``share`` is recomputed from the chosen views (not read off the solver's objective);
+    ``bound`` is the solver's proven bound on the same quantity (an upper bound on the share
+    for maximum coverage; a lower bound on the number of views for the fewest-views problem);
+    ``optimal`` is True only for an exhaustive enumeration (k <= 2) or when HiGHS reports
+    status 0 (proven optimal; mip_rel_gap is set to 0, and with integer weights HiGHS
+    detects the integral objective, so optimal means exactly optimal)."""
+
+    k: int
+    """Views allowed (maximum coverage) or needed (fewest views; -1 when none was found)."""
+    views: np.ndarray
+    """Indices of the chosen views (rows of the visibility matrix)."""
+    share: float
+    """Weight share of the coverable elements the chosen views see."""
+    bound: float
+    status: str
+    optimal: bool
+    gap: float
+    seconds: float
+    elements: int
+    """Distinct visibility signatures (weighted elements) the MILP was built on."""
+    candidates: int
+    """Views left after removing the dominated ones."""
+
+
+def _check_visibility(M, weights):
+    M = np.asarray(M)
+    if M.ndim != 2 or M.shape[0] == 0 or M.shape[1] == 0:
+        raise ValueError(f"visibility matrix must be 2-D (views x samples) and non-empty, got "
+                         f"shape {M.shape}")
+    if M.dtype != bool:
+        if not np.all((M == 0) | (M == 1)):
+            raise ValueError("visibility matrix must be boolean (or 0/1)")
+        M = M.astype(bool)
+    if weights is None:
+        w = np.ones(M.shape[1])
+    else:
+        w = np.asarray(weights, float)
+        if w.shape != (M.shape[1],):
+            raise ValueError(f"weights must have one entry per sample (column): shape "
+                             f"{(M.shape[1],)}, got {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError("weights must be finite and non-negative")
+    return M, w
+
+
+def collapse_signatures(M: np.ndarray, weights: np.ndarray | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Merge samples (columns of the (views, samples) bool matrix ``M``) that the same views
+    see into one element weighted by their summed ``weights`` (default 1 each); samples no
+    view sees are dropped. Returns the (views, elements) bool matrix and the weights; any
+    coverage objective on it equals the objective on ``M``."""
+    M, w = _check_visibility(M, weights)
+    keep = M.any(axis=0) & (w > 0)
+    P = np.packbits(M[:, keep], axis=0).T  # one byte row per sample
+    if not len(P):
+        return np.zeros((M.shape[0], 0), bool), np.zeros(0)
+    U, inv = np.unique(P, axis=0, return_inverse=True)
+    W = np.bincount(inv.ravel(), weights=w[keep], minlength=len(U))
+    return np.unpackbits(U.T, axis=0, count=M.shape[0]).astype(bool), W
+
+
+def _undominated(U: np.ndarray) -> np.ndarray:
+    """Indices of the views whose seen set is not contained in another view's (for equal
+    sets the first is kept): replacing a dominated view by its dominator never loses
+    coverage, so both MILPs keep their optimum on the undominated views."""
+    n = len(U)
+    Ui = U.astype(np.int32)
+    inter = Ui @ Ui.T  # |A_i & A_j|
+    size = np.diag(inter)
+    sub = inter == size[:, None]  # A_i subset of A_j
+    np.fill_diagonal(sub, False)
+    keep = np.ones(n, bool)
+    for i in range(n):
+        js = np.flatnonzero(sub[i] & keep)
+        # strict superset, or an equal set that comes first
+        if np.any((size[js] > size[i]) | (js < i)):
+            keep[i] = False
+    return np.flatnonzero(keep)
+
+
+_MILP_STATUS = {0: "optimal", 1: "time limit", 2: "infeasible", 3: "unbounded",
+                4: "solver error"}
+
+
+def _cover_milp(U, W, objective, k=None, share=None, time_limit_s=30.0):
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import csr_matrix, hstack, identity
+
+    nv, ne = U.shape
+    # y_e - sum_{j sees e} x_j <= 0
+    A = hstack([-csr_matrix(U.T.astype(float)), identity(ne, format="csr")], format="csr")
+    cons = [LinearConstraint(A, -np.inf, 0.0)]
+    if objective == "max":
+        c = np.concatenate((np.zeros(nv), -W))
+        cons.append(LinearConstraint(np.concatenate((np.ones(nv), np.zeros(ne)))[None, :],
+                                     0.0, float(k)))
+    else:
+        c = np.concatenate((np.ones(nv), np.zeros(ne)))
+        cons.append(LinearConstraint(csr_matrix(np.concatenate((np.zeros(nv), W))[None, :]),
+                                     share * W.sum(), np.inf))
+    integ = np.concatenate((np.ones(nv), np.zeros(ne)))
+    r = milp(c, constraints=cons, integrality=integ, bounds=Bounds(0, 1),
+             options={"time_limit": float(time_limit_s), "mip_rel_gap": 0.0,
+                      "disp": False})
+    return r
+
+
+def _enumerate_cover(U: np.ndarray, W: np.ndarray, k: int) -> tuple[np.ndarray, float]:
+    """Best 1 or 2 rows of ``U`` by exhaustive enumeration: (indices, covered weight)."""
+    s = U.astype(float) @ W
+    if k == 1 or len(U) == 1:
+        i = int(np.argmax(s))
+        return np.array([i]), float(s[i])
+    inter = (U * W).astype(float) @ U.T.astype(float)  # weight seen by both i and j
+    pair = s[:, None] + s[None, :] - inter
+    pair[np.tril_indices(len(U))] = -np.inf
+    i, j = np.unravel_index(int(np.argmax(pair)), pair.shape)
+    return np.array([i, j]), float(pair[i, j])
+
+
+def max_coverage_exact(M: np.ndarray, k: int, weights: np.ndarray | None = None,
+                       time_limit_s: float = 30.0, collapse: bool = True,
+                       enumerate_up_to: int = 2) -> CoverResult:
+    """The most weight (share of the weight any view sees) that ``k`` rows of the bool
+    (views, samples) matrix ``M`` can see together, by MILP (HiGHS through
+    ``scipy.optimize.milp``): binary x_j per view, y_e in [0, 1] per element, maximise
+    sum w_e y_e subject to y_e <= sum_{j sees e} x_j and sum x_j <= k. Samples with identical
+    columns are merged first (``collapse_signatures``; ``collapse=False`` keeps one element
+    per sample, for tests) and dominated views dropped (``_undominated``). For
+    ``k <= enumerate_up_to`` (at most 2) every set of k views is tried instead (exact, and
+    much faster than the MILP there)."""
+    import time
+
+    M, w = _check_visibility(M, weights)
+    if int(k) != k or k < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    t = time.perf_counter()
+    if collapse:
+        U, W = collapse_signatures(M, w)
+    else:
+        keep = M.any(axis=0) & (w > 0)
+        U, W = M[:, keep], w[keep]
+    tot = float(W.sum())
+    if tot <= 0:
+        raise ValueError("no view sees any (positively weighted) sample")
+    cand = _undominated(U)
+    Uc = U[cand]
+    if int(k) >= len(cand):
+        return CoverResult(int(k), cand, 1.0, 1.0, "optimal (all views)", True, 0.0,
+                           time.perf_counter() - t, len(W), len(cand))
+    if int(k) <= min(2, enumerate_up_to):
+        idx, got = _enumerate_cover(Uc, W, int(k))
+        return CoverResult(int(k), cand[idx], got / tot, got / tot, "optimal (enumeration)",
+                           True, 0.0, time.perf_counter() - t, len(W), len(cand))
+    r = _cover_milp(Uc, W, "max", k=int(k), time_limit_s=time_limit_s)
+    if r.x is None:
+        return CoverResult(int(k), np.zeros(0, int), float("nan"), float("nan"),
+                           _MILP_STATUS.get(r.status, str(r.status)), False, float("nan"),
+                           time.perf_counter() - t, len(W), len(cand))
+    chosen = cand[np.flatnonzero(r.x[: len(cand)] > 0.5)]
+    share = float(W[U[chosen].any(axis=0)].sum() / tot)
+    dual = getattr(r, "mip_dual_bound", None)
+    bound = min(1.0, -float(dual) / tot) if dual is not None and np.isfinite(dual) else share
+    gap = getattr(r, "mip_gap", None)
+    return CoverResult(int(k), chosen, share, max(bound, share),
+                       _MILP_STATUS.get(r.status, str(r.status)), r.status == 0,
+                       float(gap) if gap is not None else float("nan"),
+                       time.perf_counter() - t, len(W), len(cand))
+
+
+def min_views_exact(M: np.ndarray, share: float = 0.99, weights: np.ndarray | None = None,
+                    time_limit_s: float = 60.0) -> CoverResult:
+    """The fewest rows of ``M`` that together see at least ``share`` of the weight any view
+    sees (partial set cover), by MILP: minimise sum x_j subject to
+    sum w_e y_e >= share * W and y_e <= sum_{j sees e} x_j. ``bound`` is the proven lower
+    bound on the number of views."""
+    import time
+
+    M, w = _check_visibility(M, weights)
+    if not 0.0 < share <= 1.0:
+        raise ValueError(f"share must be in (0, 1], got {share!r}")
+    t = time.perf_counter()
+    U, W = collapse_signatures(M, w)
+    tot = float(W.sum())
+    if tot <= 0:
+        raise ValueError("no view sees any (positively weighted) sample")
+    cand = _undominated(U)
+    # the row is met to the solver's feasibility tolerance: ask for a hair more, then check
+    r = _cover_milp(U[cand], W, "min", share=min(1.0, share + 1e-9), time_limit_s=time_limit_s)
+    status = _MILP_STATUS.get(r.status, str(r.status))
+    dual = getattr(r, "mip_dual_bound", None)
+    lb = float(np.ceil(dual - 1e-6)) if dual is not None and np.isfinite(dual) else float("nan")
+    if r.x is None:
+        return CoverResult(-1, np.zeros(0, int), float("nan"), lb, status, False,
+                           float("nan"), time.perf_counter() - t, len(W), len(cand))
+    chosen = cand[np.flatnonzero(r.x[: len(cand)] > 0.5)]
+    got = float(W[U[chosen].any(axis=0)].sum() / tot)
+    gap = getattr(r, "mip_gap", None)
+    return CoverResult(len(chosen), chosen, got, lb, status,
+                       r.status == 0 and got >= share - 1e-12,
+                       float(gap) if gap is not None else float("nan"),
+                       time.perf_counter() - t, len(W), len(cand))
+
+
+def exact_oracle(M: np.ndarray, max_k: int = 8, share: float = 0.99,
+                 weights: np.ndarray | None = None, time_limit_s: float = 30.0,
+                 greedy: list[float] | None = None) -> dict:
+    """Exact maximum coverage for k = 1..``max_k`` views and the fewest views that see
+    ``share`` of what any view sees, on the bool (views, samples) matrix ``M``; a JSON-able
+    summary. ``greedy`` (the greedy shares for k = 1..) short-cuts the trivial case: once
+    greedy sees everything, so does the optimum. The fewest views come from the exact curve
+    when it crosses ``share`` within ``max_k`` (proven when every k below is proven short of
+    it), else from ``min_views_exact``."""
+    import time
+
+    t = time.perf_counter()
+    M, w = _check_visibility(M, weights)
+    U, W = collapse_signatures(M, w)
+    tot = float(W.sum())
+    if tot <= 0:
+        raise ValueError("no view sees any (positively weighted) sample")
+    rows = []
+    for k in range(1, int(max_k) + 1):
+        if greedy and len(greedy) >= k and greedy[k - 1] >= 1.0:
+            rows.append({"k": k, "share": 1.0, "bound": 1.0, "status": "optimal (greedy sees "
+                         "all)", "optimal": True, "seconds": 0.0, "views": []})
+            continue
+        r = max_coverage_exact(U, k, W, time_limit_s=time_limit_s)
+        rows.append({"k": k, "share": r.share, "bound": r.bound, "status": r.status,
+                     "optimal": r.optimal, "seconds": round(r.seconds, 2),
+                     "views": [int(v) for v in r.views]})
+    mv = None
+    for i, r in enumerate(rows):
+        if r["share"] >= share:
+            below = all(q["optimal"] for q in rows[:i])
+            mv = {"views": r["k"], "share": r["share"], "lower_bound": r["k"] if below else
+                  max([q["k"] + 1 for q in rows[:i] if q["bound"] < share] or [1]),
+                  "status": "optimal (from the exact curve)" if below else "feasible",
+                  "optimal": below, "seconds": 0.0}
+            break
+    if mv is None:
+        lb = max([q["k"] + 1 for q in rows if q["bound"] < share] or [1])
+        r = min_views_exact(U, share, W, time_limit_s=2 * time_limit_s)
+        mv = {"views": r.k, "share": r.share, "lower_bound": max(lb, int(r.bound))
+              if np.isfinite(r.bound) else lb, "status": r.status, "optimal": r.optimal,
+              "seconds": round(r.seconds, 2), "chosen": [int(v) for v in r.views]}
+    return {"exact": rows, "min_views": mv, "share_target": share, "elements": int(len(W)),
+            "samples": int(M.any(axis=0).sum()), "weight": tot,
+            "seconds": round(time.perf_counter() - t, 2)}

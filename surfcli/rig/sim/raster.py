@@ -34,6 +34,10 @@ _JIT = dict(cache=True, nogil=True, error_model="numpy")
 #: ray directions (~1e-4 px at 1000 px) many times over; the intersection test decides.
 MARGIN_PX = 0.05
 
+#: Triangles with a vertex nearer the camera plane than this (metres) are not projected
+#: but tested ray by ray (their image is huge or unbounded).
+_Z_PROJECT = 1e-3
+
 #: A pixel centre this close outside a triangle's projected edge (pixels) still counts as
 #: inside, so that a ray through a shared edge finds one of the two triangles.
 EDGE_EPS_PX = 1e-6
@@ -119,7 +123,7 @@ def first_hits(V, F, R, tc, fx, fy, cx, cy, w, h, rays, margin, eps, E, cull):
             if dot > 1e-9 * np.sqrt((nx * nx + ny * ny + nz * nz)
                                     * (gx * gx + gy * gy + gz * gz)):
                 continue
-        if za > 0.0 and zb > 0.0 and zc > 0.0:
+        if za > _Z_PROJECT and zb > _Z_PROJECT and zc > _Z_PROJECT:
             ua, ub, uc = U[a], U[b], U[c]
             va, vb, vc = W[a], W[b], W[c]
             r0 = max(0.0, np.ceil(min(va, vb, vc) - margin))
@@ -168,8 +172,9 @@ def first_hits(V, F, R, tc, fx, fy, cx, cy, w, h, rays, margin, eps, E, cull):
                     best_iz[q] = iz if ok else bi
                     best_f[q] = f if ok else best_f[q]
         else:
-            # A vertex behind the camera: the image is unbounded, so every pixel's ray is
-            # tested against the triangle itself.
+            # A vertex behind the camera (or within a millimetre of its plane): the image is
+            # unbounded (or too large for the edge functions' precision), so every pixel's
+            # ray is tested against the triangle itself.
             e1x, e1y, e1z = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
             e2x, e2y, e2z = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
             sx, sy, sz = ox - V[a, 0], oy - V[a, 1], oz - V[a, 2]

@@ -4,7 +4,9 @@ optimised sweep against constant heights on the simulated leg (issue 7).
 Environment knobs (the defaults keep the total under 10 minutes on 2 shared cores):
 ``BENCH_OPT_SEEDS`` (default 1), ``BENCH_OPT_SHAPES`` (comma list of leg, cyl45, cyl80;
 default ``leg``), ``BENCH_OPT_STEP`` (sweep step, 0.04 m), ``BENCH_OPT_CEM_EPOCHS`` (7),
-``BENCH_OPT_CONSTANT`` (1: the constant-height/F-score comparison on the leg).
+``BENCH_OPT_CONSTANT`` (1: the constant-height/F-score comparison on the leg),
+``BENCH_OPT_REEVAL`` (4; the recipe uses 8): fresh noise seeds on which each optimiser's chosen
+trajectory is swept again, the primary BO/CEM figure (docs/optimize.md: the winner's curse).
 The issue's sweeps-to-target study asks for 5 seeds × 3 shapes: ``recipes/sweeps_to_target.sh``
 runs it (about 15× this budget); ``make bench`` runs one seed of the leg. Every row's note says
 what ran. Timings: wall and CPU (``time.process_time`` of this process; the agents of the
@@ -136,8 +138,21 @@ def run() -> list[dict]:
                         f"0.265, 0.35 m; max |score difference| {max(dscore):.4f}"})
 
     # 2. sweeps-to-target: CEM (70) vs BO (20) on the same phantom and seed
-    hits, ratios, fresh_ratios = [], [], []
+    from concurrent.futures import ProcessPoolExecutor
+
+    from surfcli.rus.optimize import _evaluate_star, _worker_init
+
+    hits, ratios, fresh_ratios, argmax_ratios, shape_of = [], [], [], [], []
     reeval = int(os.environ.get("BENCH_OPT_REEVAL", 4))
+    pool = ProcessPoolExecutor(2, initializer=_worker_init)
+
+    def fresh_mean(task, coeffs):
+        """Mean score of ``coeffs`` swept again on ``reeval`` fresh sensor-noise seeds (the
+        same seeds for every trajectory: common random numbers)."""
+        jobs = [(task, np.asarray(coeffs, float), 10_000 + j) for j in range(reeval)]
+        return float(np.nanmean([r.get("score", np.nan) for r in pool.map(_evaluate_star,
+                                                                            jobs)]))
+
     for shape in shapes:
         kind, params = SHAPES[shape]
         for seed in range(seeds):
@@ -161,22 +176,38 @@ def run() -> list[dict]:
             ratios.append(np.nanmax(bo_s) / np.nanmax(cem_s))
             tag = f"{shape}.s{seed}"
             # the best of 70 noisy scores is biased upwards more than the best of 20 (the
-            # winner's curse): sweep each optimiser's chosen trajectory again on fresh noise
-            fresh = {n: float(np.nanmean([evaluate_agent(task, np.array(
-                [res[n].best[f"a{i}"] for i in range(5)]), 10_000 + j).get("score", np.nan)
-                for j in range(reeval)])) for n in ("cem", "bo")}
-            fresh_ratios.append(fresh["bo"] / fresh["cem"])
+            # winner's curse): sweep each optimiser's chosen trajectory again on fresh noise.
+            # CEM's choice is the paper's (its highest observed score); BO's is noise-aware
+            # (the highest GP posterior mean); "BO argmax" is BO's highest observed score.
+            coef = lambda row: [row[f"a{i}"] for i in range(5)]  # noqa: E731
+            bo_argmax = res["bo"].rows[int(np.nanargmax(bo_s))]
+            fresh = {"cem": fresh_mean(task, coef(res["cem"].best)),
+                     "bo": fresh_mean(task, coef(res["bo"].best))}
+            fresh["bo_argmax"] = (fresh["bo"] if coef(bo_argmax) == coef(res["bo"].best)
+                                  else fresh_mean(task, coef(bo_argmax)))
+            fr = fresh["bo"] / fresh["cem"]
+            fresh_ratios.append(fr)
+            argmax_ratios.append(fresh["bo_argmax"] / fresh["cem"])
+            shape_of.append(shape)
+            b = res["bo"].best
+            gp_mean = b["score"] if res["bo"].model_score is None else res["bo"].model_score
             print(f"    {shape} seed {seed}: CEM best {np.nanmax(cem_s):.4f} "
                   f"({res['cem_s']:.0f} s), BO best {np.nanmax(bo_s):.4f} ({res['bo_s']:.0f} s), "
                   f"BO sweeps to 99 % of CEM: {hit}; chosen trajectories on {reeval} fresh "
                   f"noise draws: CEM {fresh['cem']:.4f}, BO {fresh['bo']:.4f} "
-                  f"({fresh['bo'] / fresh['cem'] * 100:.1f} %)", file=sys.stderr, flush=True)
+                  f"({fr * 100:.1f} %), BO argmax {fresh['bo_argmax']:.4f} "
+                  f"({argmax_ratios[-1] * 100:.1f} %)", file=sys.stderr, flush=True)
             out.append({"name": f"optimize.{tag}.bo_vs_cem_fresh_noise",
-                        "value": round(fresh["bo"] / fresh["cem"] * 100, 1), "unit": "%",
-                        "target": ">= 99",
-                        "note": f"each optimiser's best trajectory swept again with {reeval} "
-                                f"fresh noise seeds: CEM {fresh['cem']:.4f}, BO "
-                                f"{fresh['bo']:.4f}"})
+                        "value": round(fr * 100, 1), "unit": "%", "target": ">= 99",
+                        "note": f"each optimiser's chosen trajectory swept again with {reeval} "
+                                f"fresh noise seeds: CEM {fresh['cem']:.4f} (its in-loop "
+                                f"score {res['cem'].best['score']:.4f}), BO {fresh['bo']:.4f} "
+                                f"(GP mean {gp_mean:.4f}, "
+                                f"{len(res['bo'].repeats(b))} sweeps of it scored "
+                                f"{np.mean(res['bo'].repeats(b)):.4f}); BO's highest observed "
+                                f"instead ({bo_argmax['score']:.4f} in loop): "
+                                f"{fresh['bo_argmax']:.4f} = "
+                                f"{argmax_ratios[-1] * 100:.1f} %"})
             out.append({"name": f"optimize.{tag}.cem_best", "value": round(np.nanmax(cem_s), 4),
                         "unit": "score", "target": "-",
                         "note": f"{len(cem_s)} sweeps ({epochs} epochs x 10), step {step} m, "
@@ -188,8 +219,8 @@ def run() -> list[dict]:
             out.append({"name": f"optimize.{tag}.bo_sweeps_to_99pct_cem",
                         "value": hit if hit is not None else "not reached", "unit": "sweeps",
                         "target": "<= 20",
-                        "note": f"BO best {np.nanmax(bo_s):.4f} in {len(bo_s)} sweeps "
-                                f"({ratios[-1] * 100:.1f} % of CEM's), "
+                        "note": f"in loop (observed scores): BO best {np.nanmax(bo_s):.4f} in "
+                                f"{len(bo_s)} sweeps ({ratios[-1] * 100:.1f} % of CEM's), "
                                 f"{res['bo'].robot_minutes:.1f} robot min, "
                                 f"{res['bo_s']:.0f} s wall; {load()}"})
             if not (do_const and shape == "leg" and seed == 0):
@@ -227,20 +258,37 @@ def run() -> list[dict]:
                                 ", ".join(f"{h:.3f}: {f:.4f}" for h, f in zip(hs, fs)) +
                                 f"; vs the best-score constant ({hs[bc]:.3f} m) "
                                 f"{opt_f - fs[bc]:+.4f}"})
+    pool.shutdown()
     ok = [h for h in hits if h is not None]
+    fr, am = np.array(fresh_ratios), np.array(argmax_ratios)
+    out.append({"name": "optimize.bo_vs_cem_fresh_noise_mean",
+                "value": round(float(fr.mean()) * 100, 1), "unit": "%", "target": ">= 99 %",
+                "note": f"the primary figure (issue 7 item 6): {len(fr)} runs "
+                        f"({','.join(shapes)} x {seeds} seeds); BO's chosen trajectory (20 "
+                        f"sweeps, noise-aware) against CEM's (70, the paper's), each swept "
+                        f"again with {reeval} fresh noise seeds; min {fr.min() * 100:.1f} %, "
+                        f"max {fr.max() * 100:.1f} %, {int((fr >= 0.99).sum())}/{len(fr)} "
+                        f"runs >= 99 %"})
+    for shape in shapes:
+        sel = np.array([s == shape for s in shape_of])
+        out.append({"name": f"optimize.{shape}.bo_vs_cem_fresh_noise_mean",
+                    "value": round(float(fr[sel].mean()) * 100, 1), "unit": "%",
+                    "target": "-",
+                    "note": f"{int(sel.sum())} seeds; min {fr[sel].min() * 100:.1f} %, max "
+                            f"{fr[sel].max() * 100:.1f} %; BO's highest observed instead: "
+                            f"{am[sel].mean() * 100:.1f} %"})
+    out.append({"name": "optimize.bo_argmax_vs_cem_fresh_noise_mean",
+                "value": round(float(am.mean()) * 100, 1), "unit": "%", "target": "-",
+                "note": "ablation: the same BO runs, keeping the sweep with the highest "
+                        f"observed score instead of the highest GP mean; min "
+                        f"{am.min() * 100:.1f} %, max {am.max() * 100:.1f} %"})
     out.append({"name": "optimize.bo_sweeps_to_99pct_cem_mean",
                 "value": round(float(np.mean(ok)), 1) if len(ok) == len(hits) else
                 f"{len(ok)}/{len(hits)} reached", "unit": "sweeps", "target": "<= 20",
-                "note": f"{len(hits)} runs ({','.join(shapes)} x {seeds} seeds; the issue asks "
-                        f"3 shapes x 5 seeds: recipes/sweeps_to_target.sh); BO/CEM best "
+                "note": f"in loop (observed scores, biased towards CEM's 70 draws): "
+                        f"{len(hits)} runs ({','.join(shapes)} x {seeds} seeds; the issue "
+                        f"asks 3 shapes x 5 seeds: recipes/sweeps_to_target.sh); BO/CEM best "
                         f"mean {np.mean(ratios) * 100:.1f} %"})
-    out.append({"name": "optimize.bo_vs_cem_fresh_noise_mean",
-                "value": round(float(np.mean(fresh_ratios)) * 100, 1), "unit": "%",
-                "target": ">= 99",
-                "note": f"{len(fresh_ratios)} runs; BO's best trajectory (20 sweeps) against "
-                        f"CEM's (70), each swept again with {reeval} fresh noise seeds; min "
-                        f"{np.min(fresh_ratios) * 100:.1f} %, max "
-                        f"{np.max(fresh_ratios) * 100:.1f} %"})
     return out
 
 

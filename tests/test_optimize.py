@@ -99,6 +99,106 @@ def test_bo_finds_known_optimum_in_20():
     assert best > -2e-3  # the constant start alone gives about -6e-4 at best on this target
 
 
+def test_bo_noise_aware_choice_ignores_a_lucky_outlier_1d():
+    """Known answer: f(x) = -(x - 0.7)^2 on 15 grid points with seeded noise (σ 0.02) and one
+    lucky sweep (+0.3 at x = 0.21). The highest observed score is the outlier; the highest
+    GP posterior mean is next to the true optimum."""
+    x = np.linspace(0, 1, 15)
+    y = -(x - 0.7) ** 2 + 0.02 * np.random.default_rng(0).standard_normal(15)
+    y[3] += 0.3
+    assert int(np.argmax(y)) == 3  # argmax of observed: the lucky outlier at 0.21
+    bo = BayesOpt([0.0], [1.0], BOConfig(), seed=0)
+    bo.tell(x[:, None], y)
+    k = bo.recommend()
+    assert abs(x[k] - 0.7) <= 0.1
+    assert BayesOpt([0.0], [1.0], BOConfig(noise_aware=False), seed=0).recommend() == -1
+    old = BayesOpt([0.0], [1.0], BOConfig(noise_aware=False), seed=0)
+    old.tell(x[:, None], y)
+    assert old.recommend() == 3
+
+
+def test_bo_noise_aware_choice_5d():
+    """5-D: 40 seeded random points of -|u - u*|^2 (σ 0.01); one sweep far from u* is lucky
+    (+0.05 above the best true value) while 3 sweeps near it score as they should. The
+    argmax of observed is the lucky one; the recommendation is within 0.02 of the best true
+    value evaluated. (An isolated lucky point with no neighbours cannot be told from a true
+    peak by the model: that is what the confirmation sweeps are for.)"""
+    rng = np.random.default_rng(1)
+    u_star = np.array([0.3, 0.6, 0.5, 0.4, 0.7])
+    U = rng.random((40, 5))
+    U[0] = [0.95, 0.05, 0.9, 0.1, 0.05]  # far from the optimum
+    U[1:4] = np.clip(U[0] + 0.04 * rng.standard_normal((3, 5)), 0, 1)  # its neighbours
+    f = -np.sum((U - u_star) ** 2, axis=1)
+    y = f + 0.01 * rng.standard_normal(40)
+    y[0] = f.max() + 0.05
+    bo = BayesOpt(np.zeros(5), np.ones(5), BOConfig(), seed=0)
+    bo.tell(U, y)
+    k = bo.recommend()
+    assert int(np.argmax(y)) == 0 and k != 0
+    assert f[k] >= f.max() - 0.02 and f[k] > f[0] + 0.5
+
+
+def _noisy_bo(noise_aware: bool, seed: int = 2):
+    rng = np.random.default_rng(seed)
+    bo = BayesOpt([0.0, 0.0], [1.0, 1.0], BOConfig(budget=6, batch=2, confirm=2,
+                                                   noise_aware=noise_aware, candidates=256),
+                  seed=seed, init_x=[[0.3, 0.5], [0.7, 0.5]])
+    while not bo.done:
+        x = bo.ask()
+        bo.tell(x, -np.sum((x - [0.55, 0.3]) ** 2, axis=1) + 0.02 * rng.standard_normal(len(x)))
+    return bo
+
+
+def test_bo_noisy_loop_deterministic_and_confirms_leaders():
+    a, b = _noisy_bo(True), _noisy_bo(True)
+    assert np.array_equal(np.array(a.X), np.array(b.X)) and a.y == b.y
+    assert a.recommend() == b.recommend()
+    X = np.array(a.X)
+    # the last 2 sweeps (the confirmation round) re-measure 2 distinct evaluated points:
+    # the two highest posterior means before that round
+    pm = BayesOpt([0.0, 0.0], [1.0, 1.0], a.config, seed=2)
+    pm.tell(X[:4], np.array(a.y[:4]))
+    lead = np.argsort(-pm.posterior_mean())[:2]
+    assert np.allclose(X[4:], X[lead])
+    assert not np.allclose(X[4], X[5])
+    # without noise awareness the last round explores new points
+    c = np.array(_noisy_bo(False).X)
+    assert not any(np.allclose(c[5], c[j]) for j in range(5))
+
+
+def test_optimize_sweep_keeps_the_noise_aware_choice(monkeypatch):
+    """``optimize_sweep`` with BO returns the GP-mean choice as ``best`` (and ``best_plan``),
+    with ``selected_by``/``model_score`` in the summary; the sweep itself is faked."""
+    import surfcli.rus.optimize as om
+
+    def fake(task, coeffs, seed):
+        noise = np.random.default_rng(seed).standard_normal() * 0.02
+        return {"status": "ok", "score": float(0.5 - 20 * (coeffs[0] - 0.25) ** 2 + noise),
+                "metric1": 0.0, "metric2": 0.0, "metric3": 0.0, "n_points": 1000,
+                "n_subject": 500, "capture_s": 0.0, "process_s": 0.0}
+    monkeypatch.setattr(om, "evaluate_agent", fake)
+    task = om.SweepTask(start_xy=(-0.2, 0.0), end_xy=(0.2, 0.0), z_ref_m=0.1, step_m=0.1,
+                        height_range_m=(0.18, 0.36))
+    cfg = om.OptimizeConfig(optimizer="bo", seed=1, workers=1,
+                            bo=BOConfig(budget=8, batch=2, candidates=512))
+    res = om.optimize_sweep(task, cfg, om.Reacher("free"))
+    assert len(res.rows) == 8 and res.selected_by == "gp_mean"
+    opt = om.make_optimizer(cfg, 0.18, 0.36)
+    opt.tell(np.array([[r[f"a{i}"] for i in range(5)] for r in res.rows]),
+             np.array([r["score"] for r in res.rows]))
+    k = opt.recommend()
+    assert res.best is res.rows[k] and np.allclose(res.best_plan.coeffs,
+                                                    [res.rows[k][f"a{i}"] for i in range(5)])
+    b = res.summary()["best"]
+    assert b["selected_by"] == "gp_mean" and b["model_score"] == pytest.approx(
+        opt.posterior_mean()[k]) and b["sweeps_of_it"] >= 1
+    # CEM keeps the paper's choice: its highest observed score
+    cem = om.optimize_sweep(task, om.OptimizeConfig(seed=1, workers=1, cem=CEMConfig(
+        n_agents=4, n_best=2, n_epochs=2)), om.Reacher("free"))
+    assert cem.selected_by == "max_score" and cem.best["score"] == max(
+        r["score"] for r in cem.rows)
+
+
 # -- the command -----------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -316,6 +316,9 @@ class OptimizeResult:
         CEM: first epoch passing the §IV-B test.
     clouds : dict
         round -> (points, colors) of that round's best agent (Fig. 10).
+    selected_by, model_score
+        How ``best`` was chosen (the highest score, or noise-aware BO's highest GP posterior
+        mean) and, for the latter, that mean.
     """
 
     rows: list[dict[str, Any]]
@@ -326,6 +329,17 @@ class OptimizeResult:
     clouds: dict[int, tuple[np.ndarray, np.ndarray | None]]
     height_range_m: tuple[float, float]
     config: OptimizeConfig
+    selected_by: str = "max_score"
+    """How ``best`` was chosen: ``max_score`` (the highest observed score: CEM, constant) or
+    ``gp_mean`` (noise-aware BO: the highest GP posterior mean among the scored sweeps)."""
+    model_score: float | None = None
+    """``gp_mean``: the GP's posterior mean score of ``best`` (less lucky than its sweep's)."""
+
+    def repeats(self, row: dict[str, Any]) -> list[float]:
+        """Scores of every scored sweep with the same coefficients as ``row``."""
+        a = [row[f"a{i}"] for i in range(5)]
+        return [r["score"] for r in self.rows if r["status"] == "ok" and
+                [r[f"a{i}"] for i in range(5)] == a]
 
     @property
     def sweeps(self) -> int:
@@ -356,7 +370,9 @@ class OptimizeResult:
                          "metric1": b["metric1"], "metric2": b["metric2"],
                          "metric3": b["metric3"], "coeffs": [b[f"a{i}"] for i in range(5)],
                          "height_min_m": b["h_min"], "height_mean_m": b["h_mean"],
-                         "height_max_m": b["h_max"]},
+                         "height_max_m": b["h_max"], "selected_by": self.selected_by,
+                         "model_score": self.model_score, "sweeps_of_it": len(self.repeats(b)),
+                         "mean_score_of_its_sweeps": float(np.mean(self.repeats(b)))},
                 "per_round": self.round_stats()}
 
 
@@ -466,6 +482,7 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     lo, hi = task.height_range_m
     opt = make_optimizer(config, lo, hi)
     rows: list[dict[str, Any]] = []
+    all_plans: list[SweepPlan] = []
     clouds: dict[int, tuple] = {}
     best_row, best_plan = None, None
     pool = (ProcessPoolExecutor(config.workers, initializer=_worker_init)
@@ -516,6 +533,7 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
                         if best_row is None or row["score"] > best_row["score"]:
                             best_row, best_plan = row, plan
                 rows.append(row)
+                all_plans.append(plan)
                 if on_row:
                     on_row(row)
             if round_best is not None:
@@ -541,9 +559,17 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     finally:
         if pool:
             pool.shutdown(cancel_futures=True)
+    selected_by, model_score = "max_score", None
+    if hasattr(opt, "recommend") and getattr(opt.config, "noise_aware", False):
+        # BO: the trajectory with the highest GP posterior mean, not the luckiest sweep
+        k = opt.recommend()
+        if k >= 0:
+            best_row, best_plan = rows[k], all_plans[k]
+            selected_by, model_score = "gp_mean", float(opt.posterior_mean()[k])
     return OptimizeResult(rows=rows, best=best_row, best_plan=best_plan, rounds=rnd,
                           converged_at=getattr(opt, "converged_at", None), clouds=clouds,
-                          height_range_m=(lo, hi), config=config)
+                          height_range_m=(lo, hi), config=config, selected_by=selected_by,
+                          model_score=model_score)
 
 
 # -- the hardware rig (issue 11) -----------------------------------------------------------

@@ -12,6 +12,17 @@ constant heights spread over the range (a1..a4 = 0): the score depends mostly on
 by the "kriging believer" (the model pretends each chosen point returned its mean) so that
 a simulation can run them in parallel; on a real robot ``batch = 1`` is the natural setting
 and gives the same sweep count.
+
+Noise-aware (``BOConfig.noise_aware``, default on): one sweep's score is a noisy sample of its
+trajectory's quality (σ ≈ 0.01-0.03 beside differences of the same size), so the highest
+*observed* score is mostly the luckiest sweep (the winner's curse). The GP's fitted noise
+variance is therefore used three ways: (1) the incumbent of expected improvement is the
+highest posterior mean at an evaluated point, not the highest observed score (the "plug-in"
+noisy EI); (2) the last ``confirm`` sweeps re-measure the ``confirm`` evaluated trajectories
+with the highest posterior mean instead of exploring; (3) the trajectory returned as the best
+(``recommend``) is the evaluated one with the highest posterior mean, which pools its own
+repeats and its neighbours' scores. ``noise_aware = False`` is the earlier behaviour (EI on
+the observed maximum, the best observed score chosen).
 """
 
 from __future__ import annotations
@@ -38,6 +49,12 @@ class BOConfig:
     """Random candidates per acquisition maximisation (then L-BFGS-B polish of the best 3)."""
     xi: float = 0.0
     """Expected-improvement margin, in standardised score units."""
+    noise_aware: bool = True
+    """Incumbent, confirmation and the final choice by the GP posterior mean (module
+    docstring); False: by the highest observed score, no confirmation sweeps."""
+    confirm: int = 2
+    """Noise-aware only: the last sweeps of the budget re-measure the evaluated trajectories
+    with the highest posterior mean (the leaders), so the final choice rests on repeats."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -129,11 +146,39 @@ class BayesOpt:
     def done(self) -> bool:
         return self.n_told >= self.config.budget
 
+    def _data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(U, y, ok) of the told points in unit coordinates; failed sweeps (nan) are told to
+        the model as scoring like the worst one seen; ``ok`` marks the scored ones."""
+        U = np.array([self._u(x) for x in self.X])
+        y = np.asarray(self.y, float)
+        ok = np.isfinite(y)
+        return U, np.where(ok, y, y[ok].min() if ok.any() else 0.0), ok
+
+    def posterior_mean(self) -> np.ndarray:
+        """GP posterior mean (score units) at every told point (nan for failed sweeps and
+        while fewer than 2 sweeps scored)."""
+        U, y, ok = self._data()
+        out = np.full(len(y), np.nan)
+        if ok.sum() < 2:
+            return out
+        gp = GP(U, y)
+        out[ok] = gp.mu + gp.sd * gp.predict(U[ok])[0]
+        return out
+
+    def recommend(self) -> int:
+        """Index (into the told points, i.e. the history rows) of the trajectory to keep:
+        the highest GP posterior mean among the scored sweeps (noise-aware), else the highest
+        observed score. -1 when nothing scored."""
+        y = np.asarray(self.y, float)
+        if not np.isfinite(y).any():
+            return -1
+        if self.config.noise_aware and np.isfinite(y).sum() >= 2:
+            return int(np.nanargmax(self.posterior_mean()))
+        return int(np.nanargmax(y))
+
     def ask(self) -> np.ndarray:
         left = self.config.budget - self.n_told
         q = min(self.config.batch, left)
-        if self.n_told + len(self.init) < self.config.n_init:
-            pass
         if self.n_told < len(self.init):
             out = self.init[self.n_told:self.n_told + max(q, 1)]
             return np.array(out[:q])
@@ -141,19 +186,28 @@ class BayesOpt:
         if ok.sum() < 2:  # nothing to model yet: random points in the box
             rng = np.random.default_rng([self.seed, self.round])
             return self._x(rng.random((q, len(self.lo))))
-        X = np.array([self._u(x) for x in self.X])[ok]
-        y = np.asarray(self.y)[ok]
-        # failed sweeps: tell the model they scored like the worst one seen
-        if (~ok).any():
-            X = np.vstack([X, np.array([self._u(x) for x in self.X])[~ok]])
-            y = np.r_[y, np.full((~ok).sum(), y.min())]
+        X, y, okm = self._data()
+        noisy = self.config.noise_aware
+        if noisy and left <= self.config.confirm:
+            # confirmation: re-measure the leaders by posterior mean (distinct points first)
+            pm = self.posterior_mean()
+            order = np.flatnonzero(okm)[np.argsort(-pm[okm], kind="stable")]
+            lead = []
+            for i in order:
+                if not any(np.array_equal(X[i], X[j]) for j in lead):
+                    lead.append(i)
+            lead = (lead * q)[:q]
+            return self._x(X[lead])
         picks = []
         rng = np.random.default_rng([self.seed, self.round])
         for _ in range(q):
             gp = GP(X, y)
-            best = float(gp.y.max())
+            # incumbent: the best posterior mean at a scored point (noisy, "plug-in" EI), or
+            # the best observed score
+            m_obs = gp.predict(X[okm])[0] if noisy else gp.y[okm]
+            best = float(m_obs.max())
             cand = rng.random((self.config.candidates, X.shape[1]))
-            top = X[np.argsort(-y)[:3]]
+            top = X[okm][np.argsort(-m_obs, kind="stable")[:3]]
             local = np.clip(top[rng.integers(0, len(top), 512)] +
                             0.05 * rng.standard_normal((512, X.shape[1])), 0, 1)
             cand = np.vstack([cand, local])
@@ -171,6 +225,7 @@ class BayesOpt:
             mb, _ = gp.predict(bu[None])
             X = np.vstack([X, bu])  # kriging believer
             y = np.r_[y, gp.mu + gp.sd * mb[0]]
+            okm = np.r_[okm, True]
         return self._x(np.array(picks))
 
     def tell(self, x: np.ndarray, scores: np.ndarray) -> None:

@@ -1,22 +1,21 @@
 """First hits of a pinhole camera's rays by projecting the triangles (compiled with numba).
 
-A sensor's primary rays all leave one point through a pixel grid, so the triangles a ray
-can hit are exactly those whose image covers its pixel. Projecting every triangle to the
-image and testing only the pixels of its image (one row span at a time) finds the same
-first hits as a BVH ray cast, without walking a tree per ray: on one core it takes a few
-milliseconds for an 848x480 frame of a 100k-triangle scene, where Open3D's Embree cast
-takes 35-50 ms (``bench/bench_sensors.py``).
+A sensor's primary rays all leave one point through a pixel grid, so the triangle a ray
+hits first is the nearest triangle whose image covers its pixel. Each triangle is projected
+to the image; edge functions over its bounding box find the pixel centres inside it (with
+10^-6 px of slack, so a ray through a shared edge finds a triangle), and 1/z, affine in the
+image, keeps the nearest. On one core that takes a few milliseconds for an 848x480 frame of a
+100k-triangle scene, where Open3D's Embree cast takes 35-50 ms (``bench/bench_sensors.py``).
+The winner's depth, barycentrics and normal are then computed from the pixel's own ray
+(Möller & Trumbore, "Fast, minimum storage ray-triangle intersection", 1997, in float64 on
+the very float32 ray directions the Embree cast would get). ``tests/test_sensors.py``
+compares both on phantoms and tilted views: the same triangles except for rays through a
+shared edge (either triangle is a correct answer), depths within Embree's float32 rounding.
 
-Projection only chooses which (pixel, triangle) pairs to test, with a margin; whether a ray
-hits a triangle, and where, is decided by the ray-triangle intersection itself, in float64
-(Möller & Trumbore, "Fast, minimum storage ray-triangle intersection", 1997), on the very
-float32 ray directions the Embree cast would get. So the result is a ray cast's result:
-same triangles, depths within float32 rounding of Embree's (``tests/test_sensors.py``
-compares them on phantoms and tilted views). The only differences are rays through a
-shared edge or vertex, where either triangle is a correct answer.
-
-Triangles with a vertex behind the camera project to no bounded image; their pixels are
-found by testing every pixel (rare: a large table seen at a slant). The output mimics
+Triangles with a vertex behind the camera (or within 1 mm of its plane) project to no
+bounded image; every pixel's ray is tested against them (rare: a large table seen at a
+slant). Back faces of closed, consistently wound meshes are skipped while the camera is
+outside the mesh's bounding box: from outside, a ray meets a front face first. The output mimics
 ``RaycastingScene.cast_rays``: ``t_hit`` (inf on a miss), ``geometry_ids`` and
 ``primitive_ids`` (uint32, ``2**32 - 1`` on a miss), ``primitive_uvs`` and unit
 ``primitive_normals`` (zeros on a miss), Embree's geometric normal orientation included.
@@ -30,8 +29,8 @@ from surfcli.rig.sim.kernels import HAVE_NUMBA, njit
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 
-#: Pixels of margin around a triangle's projected image: covers the float32 rounding of the
-#: ray directions (~1e-4 px at 1000 px) many times over; the intersection test decides.
+#: Pixels of margin around a triangle's projected bounding box, so that the pixels on its
+#: edges are visited; the edge functions decide which are inside.
 MARGIN_PX = 0.05
 
 #: Triangles with a vertex nearer the camera plane than this (metres) are not projected
@@ -80,8 +79,8 @@ def first_hits(V, F, R, tc, fx, fy, cx, cy, w, h, rays, margin, eps, E, cull):
     faces away from the camera) are skipped: a ray from outside a closed mesh meets one of
     its front faces before any of its back faces.
 
-    Returns ``best_t`` (h * w,) float64 (inf on a miss) and ``best_f`` (h * w,) int64
-    (-1 on a miss).
+    Returns ``best_iz`` (h * w,) float64, 1 / depth of the nearest hit (0 on a miss), and
+    ``best_f`` (h * w,) int64, its triangle (-1 on a miss).
     """
     n = h * w
     best_iz = np.zeros(n)  # 1 / depth of the nearest hit so far; 0: none
@@ -175,10 +174,10 @@ def first_hits(V, F, R, tc, fx, fy, cx, cy, w, h, rays, margin, eps, E, cull):
             # A vertex behind the camera (or within a millimetre of its plane): the image is
             # unbounded (or too large for the edge functions' precision), so every pixel's
             # ray is tested against the triangle itself.
-            e1x, e1y, e1z = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
-            e2x, e2y, e2z = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
-            sx, sy, sz = ox - V[a, 0], oy - V[a, 1], oz - V[a, 2]
-            nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+            e1x, e1y, e1z = E[f, 3], E[f, 4], E[f, 5]
+            e2x, e2y, e2z = E[f, 6], E[f, 7], E[f, 8]
+            nx, ny, nz = E[f, 9], E[f, 10], E[f, 11]
+            sx, sy, sz = ox - E[f, 0], oy - E[f, 1], oz - E[f, 2]
             ax, ay, az = e2y * sz - e2z * sy, e2z * sx - e2x * sz, e2x * sy - e2y * sx
             qx, qy, qz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
             tnum = e2x * qx + e2y * qy + e2z * qz

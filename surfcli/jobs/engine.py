@@ -223,26 +223,16 @@ class Job:
                 else:
                     invoke(step.command, [a.replace("{run}", str(self.run.root))
                                           for a in step.args])
-            except KeyboardInterrupt:
-                st.status, st.error = "interrupted", "interrupted by a signal"
-                self.status = "interrupted"
-                self._save_quietly()
-                raise
-            except SystemError as exc:
-                if interrupt_in(exc) is None:
-                    st.status, st.error = "failed", str(exc)
-                    self.status = "failed"
-                    self._save_quietly()
-                    raise
-                st.status, st.error = "interrupted", "interrupted by a signal"
-                self.status = "interrupted"
-                self._save_quietly()
-                raise interrupt_in(exc) from None
             except BaseException as exc:
-                st.status, st.error = "failed", str(exc)
-                self.status = "failed"
+                # a signal, also one that arrived during compiled code (errors.interrupt_in)
+                ki = exc if isinstance(exc, KeyboardInterrupt) else interrupt_in(exc)
+                st.status, st.error = (("interrupted", "interrupted by a signal")
+                                       if ki is not None else ("failed", str(exc)))
+                self.status = st.status
                 self._save_quietly()
-                raise
+                if ki is None or ki is exc:
+                    raise
+                raise ki from None
             st.seconds = round(time.perf_counter() - t0, 3)
             st.outputs = self._collect_outputs(step, mark)
             st.status = "done"

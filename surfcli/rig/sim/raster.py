@@ -15,8 +15,8 @@ shared edge (either triangle is a correct answer), depths within Embree's float3
 Triangles with a vertex behind the camera (or within 1 mm of its plane) project to no
 bounded image; every pixel's ray is tested against them (rare: a large table seen at a
 slant). Back faces of closed, consistently wound meshes are skipped while the camera is
-outside the mesh's bounding box: from outside, a ray meets a front face first. The output mimics
-``RaycastingScene.cast_rays``: ``t_hit`` (inf on a miss), ``geometry_ids`` and
+outside the mesh's bounding box: from outside, a ray meets a front face first. The output
+mimics ``RaycastingScene.cast_rays``: ``t_hit`` (inf on a miss), ``geometry_ids`` and
 ``primitive_ids`` (uint32, ``2**32 - 1`` on a miss), ``primitive_uvs`` and unit
 ``primitive_normals`` (zeros on a miss), Embree's geometric normal orientation included.
 """

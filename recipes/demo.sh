@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job on the simulated default (README quick start): `surfcli scan` of a leg phantom
-# with the RUS paper's CEM settings (7 epochs x 10 agents; about 2.5 minutes on 2 cores), then
+# with the RUS paper's CEM settings (7 epochs x 10 agents; about 2 minutes on 2 cores), then
 # the report. Run it again and it resumes (a finished scan only reports where it is).
 # QUICK=1 uses the demonstration settings (about a minute).
 set -euo pipefail

@@ -85,8 +85,9 @@ def main(argv: list[str] | None = None) -> None:
     except BrokenPipeError:
         sys.exit(0)
     except Exception as exc:  # noqa: BLE001 - a bug: one line, traceback on request
-        if interrupt_in(exc) is not None:  # a signal during compiled code
-            _interrupted(interrupt_in(exc))
+        ki = interrupt_in(exc)
+        if ki is not None:  # a signal during compiled code
+            _interrupted(ki)
         if os.environ.get("SURFCLI_DEBUG"):
             raise
         _error(f"internal error: {type(exc).__name__}: {exc} (a bug in surfcli; rerun with "

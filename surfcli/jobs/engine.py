@@ -114,10 +114,6 @@ def invoke(command: str, args: list[str], quiet: bool = True) -> None:
             if isinstance(exc.__context__, KeyboardInterrupt):
                 raise exc.__context__ from None
             raise KeyboardInterrupt() from None
-        except SystemError as exc:  # a signal during compiled code (errors.interrupt_in)
-            if interrupt_in(exc) is None:
-                raise
-            raise interrupt_in(exc) from None
         except click.exceptions.Exit as exc:
             if exc.exit_code:
                 raise SurfcliError(f"step 'surfcli {command}' exited with {exc.exit_code}")

@@ -201,14 +201,11 @@ class RunDir:
         except KeyboardInterrupt:
             rec.finish(130, "interrupted")
             raise
-        except SystemError as exc:
-            ki = interrupt_in(exc)
-            if ki is None:
-                rec.finish(1, f"{type(exc).__name__}: {exc}")
-                raise
-            rec.finish(130, "interrupted")
-            raise ki from None
         except BaseException as exc:
+            ki = interrupt_in(exc)  # a signal during compiled code
+            if ki is not None:
+                rec.finish(130, "interrupted")
+                raise ki from None
             rec.finish(getattr(exc, "code", 1) if isinstance(exc, SystemExit) else 1,
                        f"{type(exc).__name__}: {exc}")
             raise

@@ -306,9 +306,11 @@ class PinholeRaster:
         self.E, self.N = triangle_frames(self.V, self.F)
         # Back faces of a closed, consistently wound mesh can never be a first hit from a
         # camera outside it. Outside is checked per frame against the mesh's bounding box.
-        self._orient = [_closed_orientation(np.asarray(t), np.asarray(v, np.float64))
-                        for v, t in zip(vertices, triangles)]
-        self._boxes = [(np.min(v, axis=0), np.max(v, axis=0)) for v in vertices]
+        orient = [_closed_orientation(np.asarray(t), np.asarray(v, np.float64))
+                  for v, t in zip(vertices, triangles)]
+        self._cull = np.concatenate([np.full(len(t), o) for t, o in zip(triangles, orient)])
+        self._closed = [(i, np.min(v, axis=0), np.max(v, axis=0))
+                        for i, (v, o) in enumerate(zip(vertices, orient)) if o]
         self._tri_range = np.concatenate(([0], np.cumsum([len(t) for t in triangles])))
 
     def cast(self, rays: np.ndarray, K: np.ndarray, cam_T_scene: np.ndarray, width: int,
@@ -323,10 +325,12 @@ class PinholeRaster:
         if rays.shape != (width * height, 6):
             raise ValueError(f"rays must be ({width * height}, 6) for a {width}x{height} image")
         eye = -T[:3, :3].T @ T[:3, 3]
-        cull = np.zeros(len(self.F))
-        for i, (o, (lo, hi)) in enumerate(zip(self._orient, self._boxes)):
-            if o and not np.all((eye >= lo) & (eye <= hi)):
-                cull[self._tri_range[i]:self._tri_range[i + 1]] = o
+        inside = [i for i, lo, hi in self._closed if np.all((eye >= lo) & (eye <= hi))]
+        cull = self._cull
+        if inside:  # the camera may be inside these closed meshes: cull none of theirs
+            cull = cull.copy()
+            for i in inside:
+                cull[self._tri_range[i]:self._tri_range[i + 1]] = 0.0
         _, best_f = first_hits(self.V, self.F, np.ascontiguousarray(T[:3, :3]),
                                     np.ascontiguousarray(T[:3, 3]), float(K[0, 0]),
                                     float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),

@@ -85,6 +85,16 @@ def nbv_cycle(index: int, file: str | None = None) -> str:
     """``nbv/cycle_<index>/`` or a file in it."""
     return f"{NBV_DIR}/cycle_{index}" + (f"/{file}" if file else "")
 
+# measure (wound measurements; schema in docs/measure.md)
+MEASURE_DIR = "measure"
+MEASURE_JSON = "measure/measure.json"
+MEASURE_RIM = "measure/rim.json"
+"""The wound's rim as a closed 3D polyline (base frame, metres)."""
+MEASURE_FIGURE = "measure/measure.png"
+MEASURE_COMPARE_JSON = "measure/compare.json"
+MEASURE_DIFFERENCE = "measure/difference.ply"
+"""``--compare``: the second visit's bed coloured by its signed distance to the first's."""
+
 # scan
 SCAN_STATE = "scan/state.json"
 

@@ -42,7 +42,8 @@ def _records(run: RunDir, records: list[dict]) -> None:
     for i, r in enumerate(records):
         full.append({"command": r["command"], "argv": ["surfcli", r["command"], str(run.root)],
                      "surfcli_version": "0.1.0", "config": {}, "seed": r.get("seed", 0),
-                     "inputs": [], "outputs": [], "results": {},
+                     "inputs": r.get("inputs", []), "outputs": [],
+                     "results": r.get("results", {}),
                      "start": f"2026-01-01T10:00:{i:02d}.000+00:00",
                      "end": f"2026-01-01T10:00:{i:02d}.500+00:00", "seconds": 0.5,
                      "exit_status": r.get("exit_status", 0), "error": r.get("error"),
@@ -99,8 +100,12 @@ def build_rus_run(root: Path, n_subject: int = 5000) -> dict:
     from surfcli.rus.optimize import HISTORY_FIELDS
 
     run = RunDir(root)
-    _records(run, [{"command": c} for c in ("capture", "localize", "optimize", "capture",
-                                             "register", "score", "eval", "usplan")])
+    # the second capture sweeps optimize's chosen trajectory (its record reads best.json)
+    _records(run, [{"command": "capture", "results": {"capture": "top"}},
+                   {"command": "localize"}, {"command": "optimize"},
+                   {"command": "capture", "results": {"capture": "sweep"},
+                    "inputs": [{"path": "optimize/best.json", "sha256": "0" * 64}]},
+                   *({"command": c} for c in ("register", "score", "eval", "usplan"))])
     _rig(root)
     loc = root / "localize"
     write_json(loc / "localize.json", "localize", 1, {
@@ -275,8 +280,8 @@ def test_rus_report_sections_and_numbers(tmp_path, report_cli):
     r = report_cli(tmp_path / "run", "--json")
     assert r.code == 0, r
     out = json.loads(r.out)
-    assert out["sections"] == ["view3d", "localize", "optimize", "register", "score", "eval",
-                               "usplan", "rig", "provenance"]
+    assert out["sections"] == ["clinician-rus", "view3d", "localize", "optimize", "register",
+                               "score", "eval", "usplan", "rig", "provenance"]
     assert out["warnings"] == [] and out["figures"] == 3
     page = (tmp_path / "run" / "report.html").read_text()
     assert out["bytes"] == len(page.encode())
@@ -342,7 +347,8 @@ def test_wound_report_shows_model_and_recording_poses(tmp_path, report_cli):
     known = build_wound_run(tmp_path / "w")
     r = report_cli(tmp_path / "w", "--json")
     assert r.code == 0, r
-    assert json.loads(r.out)["sections"] == ["view3d-wound", "nbv", "rig", "provenance"]
+    assert json.loads(r.out)["sections"] == ["clinician-wound", "view3d-wound", "nbv", "rig",
+                                             "provenance"]
     page = (tmp_path / "w" / "report.html").read_text()
     assert "wound (from the stages present)" in page and "2 (complete)" in page
     assert page.count("<details>") == 1  # earlier cycle figures folded, the last one open

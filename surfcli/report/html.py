@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from surfcli.errors import InputError, SurfcliError
+from surfcli.report import clinician
 from surfcli.report.report_sections import (BUILDERS, Context, Section, esc, kv_table,
                                             provenance_section)
 
@@ -103,11 +104,8 @@ def _status(manifest: dict[str, Any]) -> tuple[str, list[str]]:
 def _job(manifest: dict[str, Any], root: Path) -> str:
     if manifest.get("job"):
         return str(manifest["job"])
-    if (root / "nbv").is_dir():
-        return "wound (from the stages present)"
-    if any((root / s).is_dir() for s in ("localize", "optimize", "usplan")):
-        return "rus (from the stages present)"
-    return "not set"
+    kind = clinician.job_kind(manifest, root)
+    return f"{kind} (from the stages present)" if kind else "not set"
 
 
 def make_report(run_dir: str | Path) -> Report:
@@ -124,8 +122,10 @@ def make_report(run_dir: str | Path) -> Report:
     ctx = Context(root, manifest, inputs=[root / "run.json"])
     sections: list[Section] = []
     warnings: list[str] = []
-    for sid, title, build in BUILDERS:
+    n_clinical = 0
+    for sid, title, build in [*clinician.BUILDERS, *BUILDERS]:
         n_fig = dict(ctx.figures)
+        n_warn = len(ctx.warnings)
         try:
             sec = build(ctx)
         except _SECTION_ERRORS as exc:
@@ -133,10 +133,12 @@ def make_report(run_dir: str | Path) -> Report:
             msg = f"{title} section skipped: {exc}"
             warnings.append(msg)
             sec = Section(sid, title, "", warning=msg)
+        warnings.extend(ctx.warnings[n_warn:])  # what a section worked around
         if sec is not None:
             sections.append(sec)
+            n_clinical += sid.startswith("clinician")
     sections.append(provenance_section(ctx))
-    page = _page(root, manifest, sections, warnings, ctx.figures)
+    page = _page(root, manifest, sections, warnings, ctx.figures, n_clinical)
     return Report(page, [s.id for s in sections], warnings,
                   list(dict.fromkeys(ctx.inputs)), len(ctx.figures))
 
@@ -208,17 +210,22 @@ def _json_script(fid: str, spec: dict) -> str:
 
 
 def _page(root: Path, manifest: dict[str, Any], sections: list[Section], warnings: list[str],
-          figures: dict[str, dict]) -> str:
+          figures: dict[str, dict], n_clinical: int = 0) -> str:
+    """The page: the clinician's sections (the first ``n_clinical`` of ``sections``), the
+    summary, then the research detail."""
     name = root.resolve().name or str(root)
+    title = clinician.page_title(manifest, root)
     status, failures = _status(manifest)
     job = _job(manifest, root)
     badge = {"ok": "ok", "failed": "bad", "empty": "muted"}[status]
     keys = [kv for s in sections for kv in s.key_numbers]
-    toc = "".join(f'<li><a href="#{esc(s.id)}">{esc(s.title)}</a>'
-                  f'{" <span class=warn-mark title=warning>⚠</span>" if s.warning else ""}</li>'
-                  for s in sections)
+    toc_items = [f'<li><a href="#{esc(s.id)}">{esc(s.title)}</a>'
+                 f'{" <span class=warn-mark title=warning>⚠</span>" if s.warning else ""}</li>'
+                 for s in sections]
+    toc = "".join(toc_items[:n_clinical]) + '<li><a href="#overview">Summary</a></li>' + \
+        "".join(toc_items[n_clinical:])
     cmds = [c for c in manifest.get("commands", []) if c.get("command") != "report"]
-    head_meta = [f"job <b>{esc(job)}</b>",
+    head_meta = [f"run folder <b>{esc(name)}</b>", f"job <b>{esc(job)}</b>",
                  f"{len(cmds)} command{'s' if len(cmds) != 1 else ''}",
                  f"created {esc(str(manifest.get('created', '?'))[:19].replace('T', ' '))} UTC",
                  f"surfcli {esc(manifest.get('surfcli_version', '?'))}"]
@@ -227,8 +234,8 @@ def _page(root: Path, manifest: dict[str, Any], sections: list[Section], warning
         overview.append('<div class="alert bad"><b>The run failed.</b><ul>'
                         + "".join(f"<li>{esc(f)}</li>" for f in failures) + "</ul></div>")
     if warnings:
-        overview.append('<div class="alert warn"><b>Some files could not be read; their '
-                        "sections are skipped.</b><ul>"
+        overview.append('<div class="alert warn"><b>Some files could not be read; what '
+                        "they hold is not shown.</b><ul>"
                         + "".join(f"<li>{esc(w)}</li>" for w in warnings) + "</ul></div>")
     if keys:
         overview.append(kv_table(keys, cls="kv summary"))
@@ -239,11 +246,15 @@ def _page(root: Path, manifest: dict[str, Any], sections: list[Section], warning
     overview.append(f'<p class="note">Run directory: <code>{esc(str(root.resolve()))}</code></p>'
                     "</section>")
     body = []
-    for s in sections:
+    for i, s in enumerate(sections):
         inner = s.body if s.warning is None else \
             f'<div class="alert warn">{esc(s.warning)}</div>'
-        body.append(f'<section id="{esc(s.id)}" class="card"><h2>{esc(s.title)}</h2>{inner}'
+        cls = "card clinician" if i < n_clinical else "card"
+        body.append(f'<section id="{esc(s.id)}" class="{cls}"><h2>{esc(s.title)}</h2>{inner}'
                     "</section>")
+    part = ('<h2 class="part" id="research">Research detail</h2><p class="note part-note">'
+            "What each stage did and found, for the engineer and the researcher.</p>"
+            if n_clinical else "")
     scripts = ""
     if figures:
         gz = gzip.compress(plotly_bundle(), compresslevel=9, mtime=0)
@@ -257,19 +268,21 @@ def _page(root: Path, manifest: dict[str, Any], sections: list[Section], warning
 <meta charset="utf-8">
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <meta name="generator" content="surfcli report">
-<title>surfcli report: {esc(name)}</title>
+<title>{esc(title)}</title>
 <style>{_CSS}</style>
 </head>
 <body data-plots="{'pending' if figures else 'none'}">
 <header>
-<div class="title"><h1>{esc(name)}</h1><span class="badge {badge}">{esc(status)}</span></div>
+<div class="title"><h1>{esc(title)}</h1><span class="badge {badge}">{esc(status)}</span></div>
 <p class="meta">{' · '.join(head_meta)}</p>
 </header>
 <div class="layout">
-<nav class="toc"><h2>Contents</h2><ol><li><a href="#overview">Summary</a></li>{toc}</ol></nav>
+<nav class="toc"><h2>Contents</h2><ol>{toc}</ol></nav>
 <main>
+{''.join(body[:n_clinical])}
+{part}
 {''.join(overview)}
-{''.join(body)}
+{''.join(body[n_clinical:])}
 <footer>Written by <code>surfcli report</code> from the files of this run directory. The page
 is self-contained: it loads nothing from the network.</footer>
 </main>
@@ -384,6 +397,23 @@ details summary { cursor: pointer; color: var(--accent); }
 .plot-failed { display: flex; align-items: center; justify-content: center; color: var(--warn);
   background: #fffbeb; border: 1px dashed #fcd34d; border-radius: 8px; min-height: 120px;
   padding: 12px; text-align: center; }
+.card.clinician { border: 2px solid #102a43; }
+.verdict { font-size: 20px; font-weight: 700; margin: 2px 0 12px; padding: 10px 14px;
+  border-radius: 8px; }
+.verdict.ok-box { background: #dcfce7; color: var(--ok); }
+.verdict.bad-box { background: #fee2e2; color: var(--bad); }
+.clin-headline { font-size: 18px; font-weight: 650; margin: 6px 0 10px; }
+.not-measured { font-size: 16px; font-weight: 600; color: var(--warn); }
+table.clin-measures th[scope], table.clin-measures tbody th { text-align: left;
+  font-weight: 600; padding: 5px 10px; white-space: nowrap; }
+table.clin-measures td.clin-value { font-weight: 700; font-size: 15px; }
+table.clin-measures td.clin-method { color: var(--muted); font-size: 13px; }
+.tissue-bar { display: flex; height: 16px; max-width: 480px; border-radius: 4px;
+  overflow: hidden; background: #e4e7eb; margin: 4px 0 8px; }
+.tissue-bar span { display: block; height: 100%; }
+h2.part { font-size: 15px; text-transform: uppercase; letter-spacing: .08em;
+  color: var(--muted); margin: 28px 2px 0; }
+.part-note { margin: 2px 2px 14px; }
 footer { color: var(--muted); font-size: 13px; padding: 4px 2px 24px; }
 @media (max-width: 900px) { .layout { display: block; padding: 12px; }
   nav.toc { position: static; margin-bottom: 16px; } }

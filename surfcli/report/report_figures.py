@@ -314,3 +314,52 @@ def wound_scene_figure(points: np.ndarray, colors: np.ndarray | None, model_name
                                       f"{z[2]:.2f})<extra></extra>"})
     layout = _scene_layout("robot base", eye=(-1.35, -1.35, 1.1))
     return {"data": data, "layout": layout, "config": CONFIG}
+
+
+# -- 3D: the clinician's wound view -------------------------------------------------------------
+def wound_measure_figure(points: np.ndarray | None, colors: np.ndarray | None,
+                         depth_m: np.ndarray | None, rim: np.ndarray,
+                         rim_colour: str = "#00b8d9") -> dict:
+    """The wound's neighbourhood with its rim, the points inside the rim coloured by depth.
+
+    Parameters
+    ----------
+    points : (n, 3) float or None
+        Points of the reconstruction near the wound (already subsampled), robot base frame.
+    colors : (n, 3) uint8 or None
+        Their recorded colours (drawn for the points outside the rim).
+    depth_m : (n,) float or None
+        Depth below the rim's plane for the points inside the rim, NaN outside it.
+    rim : (k, 3) float
+        The rim polyline (closed; the first point is repeated to draw it closed).
+    """
+    data: list[dict[str, Any]] = []
+    if points is not None and len(points):
+        P = np.asarray(points, float)
+        d = np.asarray(depth_m, float) if depth_m is not None else np.full(len(P), np.nan)
+        out, inn = ~np.isfinite(d), np.isfinite(d)
+        if out.any():
+            data.append(_cloud_trace(P[out], None if colors is None else colors[out],
+                                     f"skin around the wound ({int(out.sum()):,} points)", 1.8,
+                                     opacity=0.6))
+        if inn.any():
+            mm = d[inn] * 1000.0
+            data.append({"type": "scatter3d", "mode": "markers",
+                         "name": f"inside the rim, by depth ({int(inn.sum()):,} points)",
+                         "x": typed(P[inn, 0]), "y": typed(P[inn, 1]), "z": typed(P[inn, 2]),
+                         "marker": {"size": 2.2, "color": typed(mm), "colorscale": "Viridis",
+                                    "reversescale": True, "cmin": float(min(0.0, mm.min())),
+                                    "cmax": float(max(mm.max(), 0.1)), "showscale": True,
+                                    "colorbar": {"title": {"text": "depth below the<br>"
+                                                                   "rim plane (mm)"},
+                                                 "len": 0.6, "thickness": 14}},
+                         "customdata": typed(mm),
+                         "hovertemplate": "depth %{customdata:.2f} mm<extra></extra>"})
+    R = np.asarray(rim, float)
+    closed = np.vstack([R, R[:1]])
+    data.append({"type": "scatter3d", "mode": "lines", "name": f"rim ({len(R)} points)",
+                 "x": closed[:, 0].round(6).tolist(), "y": closed[:, 1].round(6).tolist(),
+                 "z": closed[:, 2].round(6).tolist(),
+                 "line": {"color": rim_colour, "width": 7}, "hoverinfo": "skip"})
+    layout = _scene_layout("robot base", eye=(-0.6, -0.9, 1.6))
+    return {"data": data, "layout": layout, "config": CONFIG}

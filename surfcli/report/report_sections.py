@@ -140,6 +140,8 @@ class Context:
     manifest: dict[str, Any]
     inputs: list[Path] = field(default_factory=list)
     figures: dict[str, dict] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    """Problems a section works around and still shows (listed at the top of the page)."""
     _rig: dict[str, Any] | None = None
 
     def path(self, rel: str) -> Path:
@@ -233,6 +235,65 @@ def _read_history(p: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def chosen_trajectory_captures(manifest: dict[str, Any]) -> set[str]:
+    """Names of the captures recorded along optimize's chosen trajectory (their capture
+    record read ``optimize/best.json``): the "final sweep" whose score differs from
+    optimize's in-loop best."""
+    from surfcli.runs import layout
+
+    latest: dict[str, bool] = {}
+    for c in manifest.get("commands", []):
+        if not isinstance(c, dict) or c.get("command") != "capture":
+            continue
+        name = (c.get("results") or {}).get("capture") if isinstance(c.get("results"),
+                                                                       dict) else None
+        if name:
+            latest[str(name)] = any(isinstance(i, dict) and i.get("path") ==
+                                    layout.OPTIMIZE_BEST for i in c.get("inputs") or [])
+    return {k for k, v in latest.items() if v}
+
+
+def _final_sweep_scores(ctx: Context) -> list[tuple[str, float]]:
+    """(score file name, score) of the score files of a capture of the chosen trajectory."""
+    caps = chosen_trajectory_captures(ctx.manifest)
+    d = ctx.path("score")
+    out = []
+    for p in sorted(d.glob("*.json")) if caps and d.is_dir() else []:
+        try:
+            doc = read_json(p, "score", 1)
+        except InputError:
+            continue  # the score section reports it
+        inp = str(doc.get("input") or "")
+        if any(inp == f"captures/{c}" or inp.startswith(f"captures/{c} ") for c in caps) \
+                and _finite(doc.get("score")):
+            out.append((p.stem, float(doc["score"])))
+    return out
+
+
+def _reeval(ctx: Context) -> dict[str, Any] | None:
+    """``optimize/reeval.json`` (batch's study-optimize: the chosen trajectory swept on fresh
+    noise seeds), when present and readable."""
+    import json
+
+    from surfcli.runs import layout
+
+    p = ctx.path(layout.BATCH_REEVAL)
+    if not p.is_file():
+        return None
+    try:
+        doc = json.loads(p.read_text())
+    except ValueError:
+        raise InputError(f"{p}: not valid JSON") from None
+    ctx.inputs.append(p)
+    return doc if isinstance(doc, dict) else None
+
+
+IN_LOOP_NOTE = ("The in-loop best is the highest of {n} sweeps, each one noisy draw of its "
+                "trajectory's score (sensor noise alone moves a score by about 0.01-0.03), so "
+                "it sits above what the chosen trajectory scores when it is swept again: the "
+                "winner's curse (docs/optimize.md). ")
+
+
 def optimize_section(ctx: Context) -> Section | None:
     d = ctx.path("optimize")
     files = [d / f for f in ("history.csv", "optimize.json", "best.json")]
@@ -246,8 +307,9 @@ def optimize_section(ctx: Context) -> Section | None:
         rows = [("optimizer", summary.get("optimizer")),
                 ("sweeps", f"{num(summary.get('sweeps'))} in {num(summary.get('rounds'))} "
                            f"{word}s ({num(summary.get('robot_minutes'), 1)} robot min)"),
-                ("best score", f"{num(b.get('score'))} ({word} {b.get('round')}, agent "
-                               f"{b.get('agent')})"),
+                ("best score (in loop)", f"{num(b.get('score'))} ({word} {b.get('round')}, "
+                                         f"agent {b.get('agent')}), the highest of "
+                                         f"{num(summary.get('sweeps'))} noisy sweeps"),
                 ("metrics 1 / 2 / 3", " / ".join(num(b.get(f"metric{i}"), 3) for i in (1, 2, 3))),
                 ("best heights", f"{num(b.get('height_min_m'), 3)}–"
                                  f"{num(b.get('height_max_m'), 3)} m above the subject's top"),
@@ -256,13 +318,25 @@ def optimize_section(ctx: Context) -> Section | None:
                 ("converged (§IV-B)", summary.get("converged_at_epoch") or "not within the run"),
                 ("seed", summary.get("seed"))]
         parts.append(kv_table(rows))
+        finals = _final_sweep_scores(ctx)
+        reeval = _reeval(ctx)
+        again = [f"the final sweep of the chosen trajectory scored {num(v)} (score/{k}.json, "
+                 "one fresh sweep)" for k, v in finals]
+        if reeval is not None and _finite(reeval.get("mean_score")):
+            again.append(f"swept again on {len(reeval.get('scores') or [])} fresh noise seeds "
+                         f"it scored {num(reeval['mean_score'])} on average "
+                         "(optimize/reeval.json)")
+        parts.append(note(IN_LOOP_NOTE.format(n=num(summary.get("sweeps")))
+                          + ("Here " + "; ".join(again) + "." if again else
+                             "The chosen trajectory has not been swept again in this run.")))
         per = summary.get("per_round") or []
         if per:
             parts.append(grid_table([word, "agents", "mean", "std", "max"],
                                     [[r.get("round"), r.get("n"), num(r.get("mean")),
                                       num(r.get("std")), num(r.get("max"))] for r in per],
                                     numeric={1, 2, 3, 4}))
-        keys += [("optimize: best score", num(b.get("score"))),
+        keys += [(f"optimize: in-loop best score (highest of {num(summary.get('sweeps'))} "
+                  "noisy sweeps)", num(b.get("score"))),
                  ("optimize: sweeps", f"{num(summary.get('sweeps'))} "
                                       f"({num(summary.get('robot_minutes'), 1)} robot min)")]
     rows = None
@@ -325,6 +399,7 @@ def score_section(ctx: Context) -> Section | None:
         return None
     cols: list[list[Any]] = []
     names, figs, keys = [], [], []
+    finals = dict(_final_sweep_scores(ctx))
     for p in docs:
         s = ctx.json(p, "score")
         m = s.get("metrics", {})
@@ -337,7 +412,9 @@ def score_section(ctx: Context) -> Section | None:
                      " ".join(f"{w.get(k, 0):g}" for k in ("beta1", "beta2", "beta3")),
                      f"{num(pts.get('subject'))} / {num(pts.get('total'))}",
                      s.get("input", "")])
-        keys.append((f"score ({s.get('name', p.stem)})", num(s.get("score"))))
+        keys.append((f"score ({s.get('name', p.stem)})"
+                     + (": one fresh sweep of optimize's chosen trajectory"
+                        if p.stem in finals else ""), num(s.get("score"))))
         if p.with_suffix(".png").is_file():
             figs.append(ctx.png(p.with_suffix(".png"), f"score/{p.stem}.png: what Metric 1, 2 "
                                                        "and 3 saw (RUS Fig. 5, 6)"))
@@ -345,6 +422,19 @@ def score_section(ctx: Context) -> Section | None:
               "metric 3: normal variation", "weights β1 β2 β3", "subject / all points", "input"]
     body = metric_table(names, [(k, [c[i] for c in cols]) for i, k in enumerate(labels)])
     body += note("No ground truth is needed: score = β1·M1 + β2·M2 − β3·M3 (RUS Eq. 2-5).")
+    opt = ctx.path("optimize/optimize.json")
+    if finals and opt.is_file():
+        try:
+            best = (read_json(opt, "optimize", 1).get("best") or {}).get("score")
+            sweeps = read_json(opt, "optimize", 1).get("sweeps")
+        except InputError:
+            best = sweeps = None  # the optimize section reports it
+        if _finite(best):
+            body += note(", ".join(f"score/{k}.json" for k in finals) + " scored one fresh "
+                         "sweep of optimize's chosen trajectory. Optimize's in-loop best, "
+                         f"{num(best)}, is the highest of {num(sweeps)} noisy sweeps and sits "
+                         "above it by the winner's curse (docs/optimize.md): the final sweep "
+                         "is what the chosen trajectory gives.")
     return Section("score", "Score: reconstruction quality without ground truth",
                    body + "".join(figs), keys)
 

@@ -544,3 +544,322 @@ def test_help_names_the_output(cli, monkeypatch):
                         ("surfcli.cli.report", "report", "Write report.html."))
     r = cli("report", "--help")
     assert r.code == 0 and "report.html" in r.out and "--out" in r.out and "offline" in r.out
+
+
+# -- the clinician's sections --------------------------------------------------------------
+RIM_RADIUS = 0.03
+RIM_Z = -0.2
+"""The synthetic rim: a circle on the wound fixture's skin plane (z = -0.2) about its bed."""
+# name: (value SI, unit, uncertainty SI, seen fraction) -> shown as (value, ± unc) in cm/cm²/ml
+MEASURE_VALUES = {
+    "perimeter": (2 * np.pi * RIM_RADIUS, "m", 0.0004, 1.0),
+    "opening_area": (np.pi * RIM_RADIUS ** 2, "m2", 0.6e-4, 1.0),
+    "opening_area_projected": (0.0028, "m2", 0.5e-4, 1.0),
+    "bed_area": (0.0031, "m2", 1.0e-4, 0.97),
+    "length": (0.06, "m", 0.0003, 1.0),
+    "width": (0.058, "m", 0.0003, 1.0),
+    "max_depth": (0.0100, "m", 0.0002, 0.97),
+    "mean_depth": (0.0045, "m", 0.0002, 0.97),
+    "volume": (1.4e-5, "m3", 3e-7, 0.97),
+    "undermined_volume": (None, "m3", None, 0.0),
+    "undermining_extent": (0.004, "m", 0.001, 0.4),
+}
+SHOWN = {"perimeter": ("18.85 cm", "± 0.04 cm"), "opening_area": ("28.3 cm²", "± 0.6 cm²"),
+         "opening_area_projected": ("28.0 cm²", "± 0.5 cm²"),
+         "bed_area": ("31.0 cm²", "± 1.0 cm²"), "length": ("6.00 cm", "± 0.03 cm"),
+         "width": ("5.80 cm", "± 0.03 cm"), "max_depth": ("1.00 cm", "± 0.02 cm"),
+         "mean_depth": ("0.45 cm", "± 0.02 cm"), "volume": ("14.0 ml", "± 0.3 ml"),
+         "undermined_volume": ("not measured", ""), "undermining_extent": ("0.4 cm", "± 0.1 cm")}
+
+
+def rim_circle(n: int = 64) -> np.ndarray:
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.column_stack([RIM_RADIUS * np.cos(a), RIM_RADIUS * np.sin(a), np.full(n, RIM_Z)])
+
+
+def write_measure(root: Path, complete: bool = True, missing=(), **edit) -> dict:
+    """A measure.json (surfcli/measure@1, the schema of docs/measure.md) and rim.json in a
+    run, with known values; ``edit`` replaces top-level fields. Returns the body."""
+    (root / "measure").mkdir(parents=True, exist_ok=True)
+    (root / "measure" / "rim.json").write_text(json.dumps({"points": rim_circle().tolist()}))
+    body = {"input": "nbv/final.ply", "units": "m", "complete": complete,
+            "missing": list(missing),
+            "rim": {"source": "colour", "points": 64, "file": "measure/rim.json"},
+            "skin_model": "thin-plate spline through the periwound ring (5-15 mm out)",
+            "measures": {k: {"value": v, "unit": u, "uncertainty": e, "seen_fraction": f,
+                             "method": f"{k} by the test"}
+                         for k, (v, u, e, f) in MEASURE_VALUES.items()},
+            "tissue": {"red": 0.6, "yellow": 0.3, "black": 0.05,
+                       "thresholds": "HSV: red H<20 or >340, yellow 20-70, black V<0.2"},
+            "body_axis": "unknown"}
+    body.update(edit)
+    write_json(root / "measure" / "measure.json", "measure", 1, body)
+    return body
+
+
+def write_scene(root: Path, kind: str = "wound-venous", seed: int = 3) -> None:
+    write_json(root / "scene" / "scene.json", "scene", 1, {
+        "name": f"{kind}-seed{seed}", "meshes": [], "generator": {"kind": kind, "seed": seed}})
+
+
+def _section(page: str, sid: str) -> str:
+    m = re.search(rf'<section id="{sid}" class="[^"]*"><h2>[^<]*</h2>(.*?)</section>', page,
+                  re.S)
+    assert m, sid
+    return m.group(1)
+
+
+def _text(fragment: str) -> str:
+    import html as _html
+
+    blocks = re.sub(r"</(td|th|tr|p|li|div|h\d)>", " ", fragment)
+    return " ".join(_html.unescape(re.sub(r"<[^>]+>", "", blocks)).split())
+
+
+def test_wound_clinician_section_shows_measure_json_in_clinical_units(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_wound_run(tmp_path / "w")
+    write_scene(tmp_path / "w")
+    write_measure(tmp_path / "w")
+    rep = make_report(tmp_path / "w")
+    assert rep.sections[0] == "clinician-wound" and rep.warnings == []
+    page = rep.html
+    # the clinician's card comes before the summary and the research detail
+    assert page.index('<section id="clinician-wound"') < page.index('<section id="overview"') \
+        < page.index('<section id="view3d-wound"')
+    assert "<title>Wound recording · phantom wound-venous, seed 3 · 2026-01-01</title>" in page
+    assert "<h1>Wound recording · phantom wound-venous, seed 3 · 2026-01-01</h1>" in page
+    sec = _section(page, "clinician-wound")
+    assert 'data-verdict="ready">Scan complete</p>' in sec
+    for name, (value, unc) in SHOWN.items():
+        row = re.search(rf'<tr data-measure="{name}">(.*?)</tr>', sec, re.S)
+        assert row, name
+        cells = [_text(c).strip() for c in re.findall(r"<td[^>]*>(.*?)</td>", row.group(1))]
+        assert cells[0] == value and cells[1] == unc, (name, cells)
+    assert "6.00 × 5.80 cm, area 28.3 cm², depth 1.00 cm, volume 14.0 ml" in sec
+    assert re.search(r'<tr data-measure="bed_area">.*?97 %', sec, re.S)
+    assert "60 % of the bed area" in sec and "30 % of the bed area" in sec and \
+        "5 % of the bed area" in sec and "HSV: red" in sec
+    assert "not known" in sec  # body axis unknown: the length is the wound's own axis
+
+
+def test_wound_clinician_3d_view_has_rim_and_known_depths(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_wound_run(tmp_path / "w")
+    write_measure(tmp_path / "w")
+    fig = figure(make_report(tmp_path / "w").html, "fig-clin-wound")
+    rim = trace(fig, "rim")
+    R = np.column_stack([rim[k] for k in "xyz"])
+    np.testing.assert_allclose(R[:-1], rim_circle(), atol=1e-6)
+    np.testing.assert_allclose(R[-1], R[0])  # drawn closed
+    inner = trace(fig, "inside the rim")
+    P = np.column_stack([typed_array(inner[k]) for k in "xyz"])
+    assert np.all(np.hypot(P[:, 0], P[:, 1]) < RIM_RADIUS + 1e-6)
+    # the fixture's bed is z = -0.2 - 0.01 exp(-r²/0.001): depth below the rim plane in mm
+    want = 10.0 * np.exp(-(P[:, :2] ** 2).sum(1) / 0.001)
+    np.testing.assert_allclose(typed_array(inner["marker"]["color"]), want, atol=1e-3)
+    outer = trace(fig, "skin around the wound")
+    Q = np.column_stack([typed_array(outer[k]) for k in "xyz"])
+    assert np.all(np.hypot(Q[:, 0], Q[:, 1]) > RIM_RADIUS - 1e-3)
+
+
+def test_rim_depth_known_answer_on_a_tilted_plane():
+    from surfcli.report.clinician import rim_depth
+
+    # a rim on the plane through (0, 0, 0.1) tilted 30° about x; points 5 mm below it
+    t = np.radians(30)
+    Rx = np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]])
+    rim = rim_circle() - [0, 0, RIM_Z]
+    rim = rim @ Rx.T + [0, 0, 0.1]
+    n = Rx @ [0, 0, 1.0]
+    rng = np.random.default_rng(0)
+    inside_pts = (np.column_stack([rng.uniform(-0.02, 0.02, (50, 2)), np.zeros(50)]) @ Rx.T
+                  + [0, 0, 0.1] - 0.005 * n)
+    outside_pts = np.array([[0.05, 0, 0.1], [0, 0.06, 0.13]])
+    inside, depth, normal = rim_depth(np.vstack([inside_pts, outside_pts]), rim)
+    assert inside[:50].all() and not inside[50:].any()
+    np.testing.assert_allclose(depth[:50], 0.005, atol=1e-9)
+    np.testing.assert_allclose(normal, n, atol=1e-9)
+    # turned to the given outward direction
+    _, d2, n2 = rim_depth(inside_pts, rim, outward=-n)
+    np.testing.assert_allclose(n2, -n, atol=1e-9)
+    np.testing.assert_allclose(d2, -0.005, atol=1e-9)
+
+
+def test_wound_incomplete_scan_says_what_is_missing(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_wound_run(tmp_path / "w")
+    write_measure(tmp_path / "w", complete=False,
+                  missing=["the wound's left wall was not seen (12 % of the bed)"])
+    sec = _section(make_report(tmp_path / "w").html, "clinician-wound")
+    assert ('data-verdict="not-ready">Scan incomplete: the wound&#x27;s left wall was not '
+            "seen (12 % of the bed)</p>") in sec
+    # the NBV loop ran out of views with boundary left: said from its summary alone
+    s = json.loads((tmp_path / "w" / "nbv" / "summary.json").read_text())
+    s["stop_reason"] = "max views"
+    write_json(tmp_path / "w" / "nbv" / "summary.json", "nbv-summary", 1,
+               {k: v for k, v in s.items() if k != "schema"})
+    (tmp_path / "w" / "measure" / "measure.json").unlink()
+    sec = _text(_section(make_report(tmp_path / "w").html, "clinician-wound"))
+    assert "Scan incomplete: the view limit (2 views) was reached before the wound was fully " \
+           "seen (4 boundary points and 1 unseen surface patch still open)" in sec
+
+
+def test_wound_scan_with_low_ground_truth_coverage_is_incomplete(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_wound_run(tmp_path / "w")
+    write_json(tmp_path / "w" / "eval" / "wound.json", "eval", 1, {
+        "name": "wound", "target": "wound", "tau_m": 0.002,
+        "coverage": {"within_tau": 0.42}, "cloud_to_mesh": {}, "points": {}})
+    sec = _text(_section(make_report(tmp_path / "w").html, "clinician-wound"))
+    assert "Scan incomplete: only 42.0 % of the wound's surface was recorded (phantom ground " \
+           "truth; 90 % needed)" in sec
+    assert "42.0 % within 2 mm" in sec
+
+
+def test_wound_without_measure_json_says_not_measured(tmp_path, report_cli):
+    build_wound_run(tmp_path / "w")
+    r = report_cli(tmp_path / "w", "--json")
+    assert r.code == 0 and json.loads(r.out)["warnings"] == []
+    sec = _text(_section((tmp_path / "w" / "report.html").read_text(), "clinician-wound"))
+    assert "Scan complete" in sec and "Scan incomplete" not in sec
+    assert "Wound not measured: run surfcli measure RUN" in sec
+    assert "fig-clin-wound" not in sec
+
+
+@pytest.mark.parametrize("edit,what", [
+    (lambda r: (write_measure(r), (r / "measure" / "measure.json").write_text(
+        '{"schema": "surfcli/measure@1",')), "not valid JSON"),
+    (lambda r: (write_measure(r), (r / "measure" / "measure.json").write_text(
+        '{"schema": "surfcli/measure@2"}')), "schema version 2"),
+    (lambda r: write_measure(r, measures={"perimeter": {"value": "long", "unit": "m"}}),
+     "perimeter.value must be a finite number"),
+    (lambda r: write_measure(r, measures={"opening_area": {"value": 0.1, "unit": "m"}}),
+     "measure 'opening_area' is in m2, found 'm'"),
+    (lambda r: write_measure(r, measures={"volume": {"value": 1e-5, "unit": "m3",
+                                                     "seen_fraction": 1.5}}),
+     "volume.seen_fraction must be within 0..1"),
+    (lambda r: write_measure(r, tissue={"red": 0.8, "yellow": 0.5, "black": 0.0}),
+     "the tissue shares add up to 1.300"),
+    (lambda r: write_measure(r, complete="yes"), "'complete' must be true or false"),
+    (lambda r: write_measure(r, units="mm"), "units must be 'm'"),
+    (lambda r: (write_measure(r), (r / "measure" / "rim.json").unlink()),
+     "no such file (the rim that measure.json names)"),
+    (lambda r: (write_measure(r), (r / "measure" / "rim.json").write_text(
+        '{"points": [[0, 0, 0], [1, 1]]}')), "closed polyline of at least 3"),
+    (lambda r: write_measure(r, rim={"source": "mask", "file": "../../etc/passwd"}),
+     "outside the run directory"),
+])
+def test_malformed_measure_json_warns_and_the_page_still_renders(tmp_path, report_cli, edit,
+                                                                  what):
+    build_wound_run(tmp_path / "w")
+    edit(tmp_path / "w")
+    r = report_cli(tmp_path / "w", "--json")
+    assert r.code == 0, r
+    out = json.loads(r.out)
+    assert len(out["warnings"]) == 1 and what in out["warnings"][0], out["warnings"]
+    assert "warning:" in r.err and "Wound measurements not shown" in r.err
+    page = (tmp_path / "w" / "report.html").read_text()
+    sec = _section(page, "clinician-wound")
+    # the scan line is still there (from nbv/summary.json), the measurements are not
+    assert 'data-verdict="ready">Scan complete' in sec and "data-measure=" not in sec
+    assert '<div class="alert warn">Wound measurements not shown' in sec
+    assert "Some files could not be read" in page
+    assert {"view3d-wound", "nbv", "rig"} <= set(out["sections"])
+
+
+def test_rus_clinician_section_says_why_the_plan_is_not_ready(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_rus_run(tmp_path / "run")
+    write_scene(tmp_path / "run", "leg", 0)
+    page = make_report(tmp_path / "run").html
+    assert "<title>Robotic ultrasound (RUS) · phantom leg, seed 0 · 2026-01-01</title>" in page
+    sec = _section(page, "clinician-rus")
+    assert page.index('<section id="clinician-rus"') < page.index('<section id="overview"')
+    assert ('data-verdict="not-ready">Probe plan not ready: 1 of 5 probe poses cannot be '
+            "reached (joint limit); the probe path covers the vessels at only 87.5 % of its "
+            "poses (phantom ground truth; 90 % needed)</p>") in sec
+    assert "stitched; no registration to check" in _text(sec)
+
+
+def _edit_json(p: Path, kind: str, fn) -> None:
+    doc = json.loads(p.read_text())
+    doc.pop("schema")
+    fn(doc)
+    write_json(p, kind, 1, doc)
+
+
+def _all_reachable(doc: dict) -> None:
+    for q in doc["poses"]:
+        q["reachable"], q["reason"] = True, "ok"
+    doc["summary"]["reachable"] = 5
+    doc["evaluation"]["vessel_coverage"] = 0.95
+
+
+def test_rus_probe_plan_ready_and_the_checks_that_stop_it(tmp_path):
+    from surfcli.report.html import make_report
+
+    root = tmp_path / "run"
+    build_rus_run(root)
+    _edit_json(root / "usplan" / "trajectory.json", "usplan", _all_reachable)
+    sec = _section(make_report(root).html, "clinician-rus")
+    assert 'data-verdict="ready">Probe plan ready</p>' in sec
+    assert "95.0 %" in _text(sec) and "left side, 5 poses, 10.0 cm, 10 s at 5.0 N" in _text(sec)
+    # a registration that failed its validity checks
+    write_json(root / "register" / "sweep" / "transforms.json", "transforms", 1, {
+        "status": "failed", "reason": "no pair is ok",
+        "edges": [{"source": 1, "target": 0, "status": "failed",
+                   "reasons": ["agreement", "noise"]}]})
+    sec = _text(_section(make_report(root).html, "clinician-rus"))
+    assert "Probe plan not ready: the registration of sweep is not valid (failed checks: " \
+           "agreement, noise)" in sec
+    (root / "register" / "sweep" / "transforms.json").unlink()
+    # no subject in the localisation view, and a usplan that failed afterwards
+    _edit_json(root / "localize" / "localize.json", "localize",
+               lambda d: d.update(subject_label=None))
+    _records(RunDir(root), [{"command": "usplan", "exit_status": 1,
+                             "error": "the legs cannot be separated"}])
+    sec = _text(_section(make_report(root).html, "clinician-rus"))
+    assert "usplan failed (exit 1): the legs cannot be separated" in sec
+    assert "no subject was found in the localisation view" in sec
+    # no plan at all
+    (root / "usplan" / "trajectory.json").unlink()
+    sec = _text(_section(make_report(root).html, "clinician-rus"))
+    assert "no probe plan has been made (run surfcli usplan RUN)" in sec
+
+
+def test_in_loop_best_and_final_sweep_score_are_explained(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_rus_run(tmp_path / "run")
+    page = make_report(tmp_path / "run").html
+    opt = _text(_section(page, "optimize"))
+    assert "0.5200 (epoch 1, agent 1), the highest of 6 noisy sweeps" in opt
+    assert "winner's curse (docs/optimize.md)" in opt
+    assert "the final sweep of the chosen trajectory scored 0.4977 (score/sweep.json" in opt
+    score = _text(_section(page, "score"))
+    assert "score/sweep.json scored one fresh sweep of optimize's chosen trajectory" in score
+    assert "in-loop best, 0.5200, is the highest of 6 noisy sweeps" in score
+    summary = _text(_section(page, "overview"))
+    assert "optimize: in-loop best score (highest of 6 noisy sweeps)" in summary
+    assert "score (sweep): one fresh sweep of optimize's chosen trajectory" in summary
+    # a score of another capture is not called the final sweep
+    _edit_json(tmp_path / "run" / "score" / "sweep.json", "score",
+               lambda d: d.update(input="captures/top"))
+    page = make_report(tmp_path / "run").html
+    assert "chosen trajectory has not been swept again" in _text(_section(page, "optimize"))
+    assert "fresh sweep" not in _text(_section(page, "score"))
+
+
+def test_title_names_an_imported_subject(tmp_path):
+    from surfcli.report.clinician import page_title
+
+    m = {"job": None, "created": "2026-03-04T05:06:07+00:00",
+         "commands": [{"command": "import", "start": "2026-03-05T08:00:00+00:00",
+                       "results": {"source": "/data/visit1/scan.bag", "format": "rosbag"}}]}
+    assert page_title(m, tmp_path) == "Scan · imported scan.bag (rosbag) · 2026-03-05"

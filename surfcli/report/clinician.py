@@ -461,7 +461,7 @@ def wound_completeness(ctx: Context, md: MeasureDoc | None) -> tuple[bool, list[
                              f"{cov * 100:.1f} % within {tau * 1000:.0f} mm"
                              if isinstance(tau, (int, float)) else f"{cov * 100:.1f} %"))
             if cov < WOUND_COVERAGE_MIN:
-                missing.append(f"only {cov * 100:.0f} % of the wound's surface was recorded "
+                missing.append(f"only {cov * 100:.1f} % of the wound's surface was recorded "
                                f"(phantom ground truth; {WOUND_COVERAGE_MIN * 100:.0f} % "
                                "needed)")
     if md is not None and not md.complete:
@@ -677,7 +677,7 @@ def _plan_reasons(ctx: Context) -> tuple[list[str], list[tuple[str, str]]]:
     if isinstance(cov, (int, float)):
         facts.append(("vessel coverage (phantom ground truth)", f"{cov * 100:.1f} %"))
         if cov < VESSEL_COVERAGE_MIN:
-            why.append(f"the probe path covers the vessels at only {cov * 100:.0f} % of its "
+            why.append(f"the probe path covers the vessels at only {cov * 100:.1f} % of its "
                        f"poses (phantom ground truth; {VESSEL_COVERAGE_MIN * 100:.0f} % needed)")
     med, p95 = ev.get("normal_error_median_deg"), ev.get("normal_error_p95_deg")
     if isinstance(med, (int, float)) and isinstance(p95, (int, float)):

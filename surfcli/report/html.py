@@ -26,6 +26,7 @@ writing the report twice gives the same bytes.
 from __future__ import annotations
 
 import base64
+import functools
 import gzip
 import json
 from dataclasses import dataclass, field
@@ -71,6 +72,15 @@ def plotly_bundle() -> bytes:
     except (ModuleNotFoundError, FileNotFoundError) as exc:
         raise InputError(f"plotly.js is not available ({exc})",
                          hint="install the 'plotly' package (scripts/setup.sh does)") from None
+
+
+@functools.lru_cache(maxsize=1)
+def _plotly_gz_b64() -> str:
+    """The bundle gzip-compressed (level 9, zero time stamp) and base64-encoded, once per
+    process: compressing 4.6 MB costs about half a second, and a batch or a test writes many
+    reports."""
+    gz = gzip.compress(plotly_bundle(), compresslevel=9, mtime=0)
+    return base64.b64encode(gz).decode("ascii")
 
 
 def _read_manifest(root: Path) -> dict[str, Any]:
@@ -257,10 +267,9 @@ def _page(root: Path, manifest: dict[str, Any], sections: list[Section], warning
             if n_clinical else "")
     scripts = ""
     if figures:
-        gz = gzip.compress(plotly_bundle(), compresslevel=9, mtime=0)
         scripts = ("".join(_json_script(fid, spec) for fid, spec in figures.items())
                    + '<script type="application/octet-stream" id="plotly-js-gz">'
-                   + base64.b64encode(gz).decode("ascii") + "</script>"
+                   + _plotly_gz_b64() + "</script>"
                    + f"<script>{_LOADER}</script>")
     return f"""<!DOCTYPE html>
 <html lang="en">

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_report import SUBJECT_RGB, WOUND_RGB, build_rus_run, build_wound_run
+from test_report import (SUBJECT_RGB, WOUND_RGB, build_rus_run, build_wound_run,
+                         write_measure, write_scene)
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -84,9 +85,13 @@ def _open(browser, page_path: Path, shot_name: str):
     return page, state, problems, [u for u in requests if u != url], ctx
 
 
-def _check_page(browser, page_path: Path, shot: str, plot3d_id: str, rgb) -> None:
+def _check_page(browser, page_path: Path, shot: str, plot3d_id: str, rgb,
+                check=None) -> None:
+    """The page's figures and its 3D view (above); then ``check(page)``, if given."""
     page, state, problems, others, ctx = _open(browser, page_path, shot)
     try:
+        if check is not None:
+            check(page)
         assert state == "drawn", state
         assert problems == [], problems
         assert others == [], others  # no network, no second file
@@ -119,7 +124,15 @@ def test_rus_report_renders_in_chromium(browser, tmp_path):
 
     build_rus_run(tmp_path / "run")
     p = write_report(tmp_path / "run", record=False)
-    _check_page(browser, p, "report_rus.png", "fig-3d-rus", SUBJECT_RGB)
+
+    def probe_plan_line(page):
+        assert page.evaluate("document.querySelector('main > section').id") == "clinician-rus"
+        line = page.inner_text("#clinician-rus .verdict")
+        assert line.startswith("Probe plan not ready: 1 of 5 probe poses cannot be reached"), \
+            line
+        assert page.locator("#clinician-rus .verdict").is_visible()
+
+    _check_page(browser, p, "report_rus.png", "fig-3d-rus", SUBJECT_RGB, probe_plan_line)
 
 
 def test_wound_report_renders_in_chromium(browser, tmp_path):
@@ -127,7 +140,73 @@ def test_wound_report_renders_in_chromium(browser, tmp_path):
 
     build_wound_run(tmp_path / "w")
     p = write_report(tmp_path / "w", record=False)
-    _check_page(browser, p, "report_wound.png", "fig-3d-wound", WOUND_RGB)
+
+    def not_measured(page):  # no measure.json: the scan line, and "not measured"
+        text = page.inner_text("#clinician-wound")
+        assert "Scan complete" in text and "Wound not measured: run surfcli measure RUN" in text
+        assert page.locator("#clinician-wound tr[data-measure]").count() == 0
+
+    _check_page(browser, p, "report_wound.png", "fig-3d-wound", WOUND_RGB, not_measured)
+
+
+# measure.json's SI units -> the clinician's (written out here, independent of the report)
+CLINICAL = {"m": (100.0, "cm"), "m2": (1e4, "cm²"), "m3": (1e6, "ml")}
+RIM_RGB = (0, 184, 217)
+
+
+def test_wound_clinician_section_matches_measure_json_in_chromium(browser, tmp_path):
+    """The clinician's card is first, says "Scan complete", and every number the browser
+    shows is measure.json's value in cm / cm² / ml, to the digits shown; the 3D view draws
+    the rim of rim.json."""
+    import json
+    import re
+
+    from surfcli.report.html import write_report
+
+    root = tmp_path / "w"
+    build_wound_run(root)
+    write_scene(root)
+    write_measure(root)
+    doc = json.loads((root / "measure" / "measure.json").read_text())
+    rim = np.array(json.loads((root / "measure" / "rim.json").read_text())["points"])
+    p = write_report(root, record=False)
+
+    def clinician(page):
+        assert page.title() == "Wound recording · phantom wound-venous, seed 3 · 2026-01-01"
+        assert page.evaluate("document.querySelector('main > section').id") == \
+            "clinician-wound"
+        assert page.inner_text("#clinician-wound .verdict") == "Scan complete"
+        rows = page.eval_on_selector_all(
+            "#clinician-wound tr[data-measure]",
+            "rs => rs.map(r => [r.dataset.measure, r.cells[1].innerText, r.cells[2].innerText,"
+            " r.cells[3].innerText])")  # cells[0] is the label
+        assert {r[0] for r in rows} == set(doc["measures"])
+        for name, value, unc, seen in rows:
+            m = doc["measures"][name]
+            if m["value"] is None:
+                assert value == "not measured", (name, value)
+                continue
+            factor, unit = CLINICAL[m["unit"]]
+            got = re.fullmatch(r"(-?\d+\.(\d+)) (\S+)", value)
+            assert got and got.group(3) == unit, (name, value)
+            step = 10.0 ** -len(got.group(2))
+            assert abs(float(got.group(1)) - m["value"] * factor) <= 0.5 * step + 1e-9, \
+                (name, value, m["value"])
+            u = re.fullmatch(r"± (\d+\.\d+) (\S+)", unc)
+            assert u and abs(float(u.group(1)) - m["uncertainty"] * factor) <= 0.5 * step \
+                + 1e-9, (name, unc)
+            if m["seen_fraction"] is not None:
+                assert seen == f"{m['seen_fraction'] * 100:.0f} %", (name, seen)
+        tissue = page.inner_text("#clinician-wound table.clin-tissue")
+        for k in ("red", "yellow", "black"):
+            assert f"{doc['tissue'][k] * 100:.0f} % of the bed area" in tissue
+        # the rim as Plotly drew it (closed), from the figure's own data in the page
+        xyz = page.evaluate("""() => { const t = document.getElementById('fig-clin-wound')
+            .data.find(t => t.name.startsWith('rim')); return [t.x, t.y, t.z]; }""")
+        np.testing.assert_allclose(np.array(xyz, float).T[:-1], rim, atol=1e-6)
+
+    _check_page(browser, p, "report_wound_clinician.png", "fig-clin-wound", RIM_RGB,
+                clinician)
 
 
 def test_plots_fail_visibly_without_decompression_stream(browser, tmp_path):

@@ -863,3 +863,27 @@ def test_title_names_an_imported_subject(tmp_path):
          "commands": [{"command": "import", "start": "2026-03-05T08:00:00+00:00",
                        "results": {"source": "/data/visit1/scan.bag", "format": "rosbag"}}]}
     assert page_title(m, tmp_path) == "Scan · imported scan.bag (rosbag) · 2026-03-05"
+
+
+def test_measured_import_without_nbv_takes_completeness_from_measure_json(tmp_path):
+    from surfcli.report.html import make_report
+
+    root = tmp_path / "m"
+    _records(RunDir(root), [{"command": "import", "results": {"source": "/x/visit.bag",
+                                                              "format": "rosbag"}},
+                            {"command": "measure"}])
+    write_measure(root, input="captures/visit/cloud.obj")
+    page = make_report(root).html
+    assert "<title>Wound recording · imported visit.bag (rosbag) · 2026-01-01</title>" in page
+    sec = _text(_section(page, "clinician-wound"))
+    assert "Scan complete" in sec and "not made by surfcli nbv" in sec
+    assert "No cloud to draw" in sec  # the rim alone (the input is not a cloud file here)
+    write_measure(root, complete=False, missing=["the rim is closed by interpolation over "
+                                                 "8 mm not seen"])
+    sec = _text(_section(make_report(root).html, "clinician-wound"))
+    assert "Scan incomplete: the rim is closed by interpolation over 8 mm not seen" in sec
+    # neither a recording nor a measurement: incomplete, and says so
+    (root / "measure" / "measure.json").unlink()
+    (root / "nbv").mkdir()
+    sec = _text(_section(make_report(root).html, "clinician-wound"))
+    assert "Scan incomplete: the wound was not recorded (no nbv/summary.json)" in sec

@@ -447,6 +447,11 @@ def wound_completeness(ctx: Context, md: MeasureDoc | None) -> tuple[bool, list[
         missing += _nbv_missing(s)
         evidence.append(("recording", f"{s.get('views')} views, stopped: "
                                       f"{s.get('stop_reason') or '—'}"))
+    elif not sp.is_file() and md is not None:
+        # an imported scan or a user's mesh, measured with --input: no NBV loop to ask, so
+        # the measurement's own account of what it saw decides
+        evidence.append(("recording", "not made by surfcli nbv; completeness as measure.json "
+                                      "states it"))
     elif not sp.is_file():
         nbv = _latest(ctx.manifest, "nbv")
         missing.append("the wound was not recorded (no nbv/summary.json"

@@ -10,6 +10,10 @@ unpacks it with the browser's ``DecompressionStream`` (Chrome/Edge 80, Firefox 1
 Safari 16.4 and later) and then draws the figures. Nothing is fetched from the network: the
 page references no external script, style sheet, font or image.
 
+The page opens with the clinician's part (``clinician.BUILDERS``: the wound's measurements and
+"scan complete / incomplete", or "probe plan ready / not ready"), under a title that names
+the job, the subject and the date; the research detail follows.
+
 Sections appear only for the stages whose files exist (``report_sections.BUILDERS``), so any
 run directory gives a page: a lone capture, a RUS job, a wound job, a failed run. A stage
 file that is corrupt or of a foreign schema does not stop the report: its section is

@@ -57,6 +57,10 @@ NORMAL_P95_MAX_DEG = 8.0
 MAX_CLINICAL_POINTS = 30_000
 """Points of the wound's neighbourhood drawn in the clinician's 3D view."""
 
+READ_ERRORS = (SurfcliError, KeyError, TypeError, ValueError, IndexError, OSError,
+               AttributeError)
+"""What a file the clinician's part reads can raise when it is malformed (as html.py's)."""
+
 MEASURE_SCHEMA = ("measure", 1)
 # name -> (label a clinician reads, the SI unit the file must give; None: any of UNITS)
 MEASURES: dict[str, tuple[str, str | None]] = {
@@ -371,10 +375,6 @@ def _tissue_block(md: MeasureDoc) -> str:
 
 
 # -- completeness ---------------------------------------------------------------------------
-READ_ERRORS = (SurfcliError, KeyError, TypeError, ValueError, IndexError, OSError,
-               AttributeError)
-
-
 def _read(ctx: Context, p: Path, kind: str, why: list[str]) -> dict[str, Any] | None:
     """A stage file, or None with the reason appended to ``why``: a file that cannot be read
     cannot show that the scan is complete or the plan ready (its own section says more)."""
@@ -410,8 +410,8 @@ def _nbv_missing(summary: dict[str, Any]) -> list[str]:
         open_parts.append(f"{dplanes} unseen surface patch{'es' if dplanes != 1 else ''}")
     still = (" (" + " and ".join(open_parts) + " still open)") if open_parts else ""
     if stop == "complete" or summary.get("failure"):
-        pass
-    elif stop == "max views":
+        return out  # complete by NBV's criterion, or the failure says it all
+    if stop == "max views":
         out.append(f"the view limit ({summary.get('views')} views) was reached before the "
                    f"wound was fully seen{still}")
     elif stop.startswith("no reachable hypothesis"):

@@ -887,3 +887,15 @@ def test_measured_import_without_nbv_takes_completeness_from_measure_json(tmp_pa
     (root / "nbv").mkdir()
     sec = _text(_section(make_report(root).html, "clinician-wound"))
     assert "Scan incomplete: the wound was not recorded (no nbv/summary.json)" in sec
+
+
+def test_unreadable_nbv_summary_makes_the_scan_incomplete_not_complete(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_wound_run(tmp_path / "w")
+    (tmp_path / "w" / "nbv" / "summary.json").write_text('{"schema": "surfcli/nbv-summary@1"')
+    rep = make_report(tmp_path / "w")
+    sec = _text(_section(rep.html, "clinician-wound"))
+    assert sec.startswith("Scan incomplete: nbv/summary.json could not be read (") and \
+        "not valid JSON" in sec
+    assert any("Wound recording section skipped" in w for w in rep.warnings)

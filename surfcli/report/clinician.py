@@ -579,7 +579,7 @@ def wound_clinician_section(ctx: Context) -> Section | None:
         ctx.warnings.append(problem)
     complete, missing, evidence = wound_completeness(ctx, md)
     parts = [_verdict(complete, "Scan complete", "Scan incomplete", missing)]
-    keys = [("scan", "complete" if complete else "incomplete")]
+    keys = [("scan status", "complete" if complete else "incomplete")]
     if problem:
         parts.append(f'<div class="alert warn">{esc(problem)}. Fix or delete the file and run '
                      "<code>surfcli measure RUN</code> again.</div>")
@@ -705,7 +705,7 @@ def rus_clinician_section(ctx: Context) -> Section | None:
     if not why and ctx.path(layout.USPLAN_PROGRAM).is_file():
         body += note("The robot program is usplan/program.script (URScript, force mode).")
     return Section("clinician-rus", "For the clinician: the probe plan", body,
-                   [("probe plan", "ready" if not why else "not ready")])
+                   [("probe plan status", "ready" if not why else "not ready")])
 
 
 BUILDERS = [

@@ -660,6 +660,9 @@ def test_wound_clinician_3d_view_has_rim_and_known_depths(tmp_path):
     # the fixture's bed is z = -0.2 - 0.01 exp(-r²/0.001): depth below the rim plane in mm
     want = 10.0 * np.exp(-(P[:, :2] ** 2).sum(1) / 0.001)
     np.testing.assert_allclose(typed_array(inner["marker"]["color"]), want, atol=1e-3)
+    # seen face-on: the camera on the rim plane's normal, on the cameras' side (+z here)
+    eye = fig["layout"]["scene"]["camera"]["eye"]
+    np.testing.assert_allclose([eye["x"], eye["y"], eye["z"]], [0, 0, 1.9], atol=1e-3)
     outer = trace(fig, "skin around the wound")
     Q = np.column_stack([typed_array(outer[k]) for k in "xyz"])
     assert np.all(np.hypot(Q[:, 0], Q[:, 1]) > RIM_RADIUS - 1e-3)

@@ -551,8 +551,10 @@ def _clinical_figure(ctx: Context, md: MeasureDoc) -> tuple[str, str]:
         cols = cloud.colors[near] if cloud.colors is not None else None
         inside, d, _ = rim_depth(pts, rim, outward)
         depth = np.where(inside, d, np.nan)
-    spec = rf.wound_measure_figure(pts, cols, depth, rim)
-    cap = ("The wound and its rim (cyan, measure/rim.json: " + md.rim_source + ", "
+    normal = rim_depth(rim, rim, outward)[2]
+    spec = rf.wound_measure_figure(pts, cols, depth, rim, view_dir=normal)
+    cap = ("The wound seen face-on, with its rim (cyan, measure/rim.json: " + md.rim_source
+           + ", "
            f"{len(rim)} points). Inside the rim, points are coloured by their depth below the "
            "rim's best-fit plane, a display aid; the depths in the table are measured below "
            f"the reconstructed skin ({md.skin_model or 'measure.json states no skin model'})."

@@ -319,7 +319,8 @@ def wound_scene_figure(points: np.ndarray, colors: np.ndarray | None, model_name
 # -- 3D: the clinician's wound view -------------------------------------------------------------
 def wound_measure_figure(points: np.ndarray | None, colors: np.ndarray | None,
                          depth_m: np.ndarray | None, rim: np.ndarray,
-                         rim_colour: str = "#00b8d9") -> dict:
+                         rim_colour: str = "#00b8d9",
+                         view_dir: np.ndarray | None = None) -> dict:
     """The wound's neighbourhood with its rim, the points inside the rim coloured by depth.
 
     Parameters
@@ -332,6 +333,10 @@ def wound_measure_figure(points: np.ndarray | None, colors: np.ndarray | None,
         Depth below the rim's plane for the points inside the rim, NaN outside it.
     rim : (k, 3) float
         The rim polyline (closed; the first point is repeated to draw it closed).
+    view_dir : (3,) float, optional
+        Direction from the wound to the viewer (the rim plane's outward normal: the wound is
+        seen face-on, as a clinician looks at it). With ``aspectmode: data`` every axis is
+        scaled alike, so a data direction is a camera direction.
     """
     data: list[dict[str, Any]] = []
     if points is not None and len(points):
@@ -361,5 +366,9 @@ def wound_measure_figure(points: np.ndarray | None, colors: np.ndarray | None,
                  "x": closed[:, 0].round(6).tolist(), "y": closed[:, 1].round(6).tolist(),
                  "z": closed[:, 2].round(6).tolist(),
                  "line": {"color": rim_colour, "width": 7}, "hoverinfo": "skip"})
-    layout = _scene_layout("robot base", eye=(-0.6, -0.9, 1.6))
+    eye = (-0.6, -0.9, 1.6)
+    if view_dir is not None and np.linalg.norm(view_dir) > 0:
+        v = np.asarray(view_dir, float) / np.linalg.norm(view_dir)
+        eye = tuple(float(c) for c in np.round(1.9 * v, 4))
+    layout = _scene_layout("robot base", eye=eye)
     return {"data": data, "layout": layout, "config": CONFIG}

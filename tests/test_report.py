@@ -902,3 +902,16 @@ def test_unreadable_nbv_summary_makes_the_scan_incomplete_not_complete(tmp_path)
     assert sec.startswith("Scan incomplete: nbv/summary.json could not be read (") and \
         "not valid JSON" in sec
     assert any("Wound recording section skipped" in w for w in rep.warnings)
+
+
+def test_a_missing_sentence_beside_complete_true_still_makes_it_incomplete(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_wound_run(tmp_path / "w")
+    write_measure(tmp_path / "w", complete=True, missing=["the undermining was not seen"])
+    sec = _section(make_report(tmp_path / "w").html, "clinician-wound")
+    assert _text(sec).startswith("Scan incomplete: the undermining was not seen")
+    # measures seen less than 95 % are marked; fully seen ones are not
+    assert re.search(r'<tr data-measure="undermining_extent">.*?clin-seen partly">40 %', sec,
+                     re.S)
+    assert re.search(r'<tr data-measure="perimeter">.*?clin-seen">100 %', sec, re.S)

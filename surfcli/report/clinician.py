@@ -54,6 +54,8 @@ VESSEL_COVERAGE_MIN = 0.9
 NORMAL_MEDIAN_MAX_DEG = 3.0
 NORMAL_P95_MAX_DEG = 8.0
 """usplan's targets against ground truth (docs/usplan.md, Evaluation)."""
+SEEN_WARN = 0.95
+"""A measure of which the scan saw less than this share is marked as partly seen."""
 MAX_CLINICAL_POINTS = 30_000
 """Points of the wound's neighbourhood drawn in the clinician's 3D view."""
 
@@ -313,11 +315,12 @@ def _measure_row(m: Measure) -> str:
     v, u, unit = clinical(m)
     label = MEASURES.get(m.name, (m.name.replace("_", " "), None))[0]
     seen = "—" if m.seen_fraction is None else f"{m.seen_fraction * 100:.0f} %"
+    partly = m.seen_fraction is not None and m.seen_fraction < SEEN_WARN
     si = "" if m.value is None else f' data-si="{m.value!r}"'
     return (f'<tr data-measure="{esc(m.name)}"><th>{esc(label)}</th>'
             f'<td class="num clin-value"{si}>{esc(v)}{(" " + esc(unit)) if unit else ""}</td>'
             f'<td class="num clin-unc">{esc(u)}{(" " + esc(unit)) if u and unit else ""}</td>'
-            f'<td class="num clin-seen">{esc(seen)}</td>'
+            f'<td class="num clin-seen{" partly" if partly else ""}">{esc(seen)}</td>'
             f'<td class="clin-method">{esc(m.method)}</td></tr>')
 
 
@@ -469,7 +472,9 @@ def wound_completeness(ctx: Context, md: MeasureDoc | None) -> tuple[bool, list[
                 missing.append(f"only {cov * 100:.1f} % of the wound's surface was recorded "
                                f"(phantom ground truth; {WOUND_COVERAGE_MIN * 100:.0f} % "
                                "needed)")
-    if md is not None and not md.complete:
+    if md is not None and (not md.complete or md.missing):
+        # a sentence of what was not seen makes the scan incomplete even beside
+        # "complete": true; calling a partial scan complete is the worse mistake
         missing += md.missing or ["the measurement says the scan is incomplete"]
     return not missing, missing, evidence
 

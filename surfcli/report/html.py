@@ -420,6 +420,7 @@ details summary { cursor: pointer; color: var(--accent); }
 table.clin-measures th[scope], table.clin-measures tbody th { text-align: left;
   font-weight: 600; padding: 5px 10px; white-space: nowrap; }
 table.clin-measures td.clin-value { font-weight: 700; font-size: 15px; }
+table.clin-measures td.partly { color: var(--warn); font-weight: 700; }
 table.clin-measures td.clin-method { color: var(--muted); font-size: 13px; }
 .tissue-bar { display: flex; height: 16px; max-width: 480px; border-radius: 4px;
   overflow: hidden; background: #e4e7eb; margin: 4px 0 8px; }

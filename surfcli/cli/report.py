@@ -15,6 +15,11 @@ from surfcli.stages.report import Config
 def report(run_dir, out, as_json) -> None:
     """Write a self-contained HTML report of a run directory (default RUN_DIR/report.html).
 
+    It opens with what a clinician acts on: for a wound run "Scan complete" or "Scan
+    incomplete: <what is missing>" and the measurements of measure/measure.json in cm, cm²
+    and ml (or "not measured"); for a RUS run "Probe plan ready" or "Probe plan not ready:
+    <why>". Its title names the job, the subject and the date. The research detail follows.
+
     One file that opens offline in any current browser: the run's provenance (run.json),
     the rig, and one section per stage that ran (localize, optimize, register, score, eval,
     usplan, nbv, captures) with its figures and tables; an interactive 3D view of the

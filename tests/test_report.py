@@ -649,7 +649,9 @@ def test_wound_clinician_3d_view_has_rim_and_known_depths(tmp_path):
 
     build_wound_run(tmp_path / "w")
     write_measure(tmp_path / "w")
-    fig = figure(make_report(tmp_path / "w").html, "fig-clin-wound")
+    page = make_report(tmp_path / "w").html
+    assert make_report(tmp_path / "w").html == page  # deterministic, like the rest
+    fig = figure(page, "fig-clin-wound")
     rim = trace(fig, "rim")
     R = np.column_stack([rim[k] for k in "xyz"])
     np.testing.assert_allclose(R[:-1], rim_circle(), atol=1e-6)

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -187,11 +187,11 @@ class MeasureDoc:
     body_axis: str
     input: str
     figure: Path | None
-    warnings: list[str] = field(default_factory=list)
 
 
-def _number(v: Any, what: str, path: Path, allow_none: bool = True) -> float | None:
-    if v is None and allow_none:
+def _number(v: Any, what: str, path: Path) -> float | None:
+    """A finite number or None (JSON null: not measured); anything else is refused."""
+    if v is None:
         return None
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise InputError(f"{path}: {what} must be a finite number, found {v!r}")
@@ -241,7 +241,8 @@ def read_measure(ctx: Context) -> MeasureDoc | None:
         seen = _number(m.get("seen_fraction"), f"{name}.seen_fraction", p)
         if seen is not None and not 0.0 <= seen <= 1.0:
             raise InputError(f"{p}: {name}.seen_fraction must be within 0..1, found {seen}")
-        measures[str(name)] = Measure(str(name), value, unit, unc, seen, str(m.get("method") or ""))
+        measures[str(name)] = Measure(str(name), value, unit, unc, seen,
+                                      str(m.get("method") or ""))
     tissue, thresholds = None, ""
     t = doc.get("tissue")
     if t is not None:
@@ -287,7 +288,7 @@ def _read_rim(ctx: Context, rel: str) -> np.ndarray:
     if a.ndim != 2 or a.shape[1] != 3 or len(a) < 3 or not np.isfinite(a).all():
         raise InputError(f"{ctx.root / rel}: 'points' must be a closed polyline of at least "
                          "3 finite [x, y, z] points")
-    ctx.inputs.append(p)
+    ctx.inputs.append(ctx.root / rel)
     if len(a) > 3 and np.allclose(a[0], a[-1]):
         a = a[:-1]  # closed by repeating the first point
     return a
@@ -557,7 +558,10 @@ def _clinical_figure(ctx: Context, md: MeasureDoc) -> tuple[str, str]:
         inside, d, _ = rim_depth(pts, rim, outward)
         depth = np.where(inside, d, np.nan)
     normal = rim_depth(rim, rim, outward)[2]
-    spec = rf.wound_measure_figure(pts, cols, depth, rim, view_dir=normal)
+    # measure works in its input's frame: the robot base for the NBV recording
+    frame = "robot base" if src is None or src == ctx.path(layout.NBV_FINAL) else \
+        "the measured cloud's"
+    spec = rf.wound_measure_figure(pts, cols, depth, rim, view_dir=normal, frame=frame)
     cap = ("The wound seen face-on, with its rim (cyan, measure/rim.json: " + md.rim_source
            + ", "
            f"{len(rim)} points). Inside the rim, points are coloured by their depth below the "

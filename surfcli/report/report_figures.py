@@ -320,7 +320,7 @@ def wound_scene_figure(points: np.ndarray, colors: np.ndarray | None, model_name
 def wound_measure_figure(points: np.ndarray | None, colors: np.ndarray | None,
                          depth_m: np.ndarray | None, rim: np.ndarray,
                          rim_colour: str = "#00b8d9",
-                         view_dir: np.ndarray | None = None) -> dict:
+                         view_dir: np.ndarray | None = None, frame: str = "robot base") -> dict:
     """The wound's neighbourhood with its rim, the points inside the rim coloured by depth.
 
     Parameters
@@ -370,5 +370,5 @@ def wound_measure_figure(points: np.ndarray | None, colors: np.ndarray | None,
     if view_dir is not None and np.linalg.norm(view_dir) > 0:
         v = np.asarray(view_dir, float) / np.linalg.norm(view_dir)
         eye = tuple(float(c) for c in np.round(1.9 * v, 4))
-    layout = _scene_layout("robot base", eye=eye)
+    layout = _scene_layout(frame, eye=eye)
     return {"data": data, "layout": layout, "config": CONFIG}

@@ -861,6 +861,17 @@ def test_in_loop_best_and_final_sweep_score_are_explained(tmp_path):
     assert "fresh sweep" not in _text(_section(page, "score"))
 
 
+def test_an_optimiser_study_has_no_clinician_part(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_rus_run(tmp_path / "run")
+    RunDir(tmp_path / "run").set_job("study-optimize")  # a batch row's job
+    rep = make_report(tmp_path / "run")
+    assert not any(s.startswith("clinician") for s in rep.sections)
+    assert "<title>Optimiser study (RUS sweep heights) · subject not recorded" in rep.html
+    assert 'id="research"' not in rep.html
+
+
 def test_title_names_an_imported_subject(tmp_path):
     from surfcli.report.clinician import page_title
 

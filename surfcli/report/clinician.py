@@ -87,10 +87,16 @@ RIM_COLOUR = "#00b8d9"
 
 
 # -- the job, the subject, the date: the page title ---------------------------------------
+# run.json's job (scan's, or a batch row's) -> the kind of page
+_JOBS = {"rus": "rus", "wound": "wound", "scan-rus": "rus", "scan-wound": "wound",
+         "study-optimize": "study"}
+
+
 def job_kind(manifest: dict[str, Any], root: Path) -> str | None:
-    """``rus``, ``wound`` or None: the manifest's job, else the one the stages present say."""
-    job = manifest.get("job")
-    if job in ("rus", "wound"):
+    """``rus``, ``wound``, ``study`` (batch's optimiser study: research only, no clinician's
+    part) or None: from the manifest's job, else from the stages present."""
+    job = _JOBS.get(str(manifest.get("job")))
+    if job is not None:
         return job
     if (root / layout.NBV_DIR).is_dir() or (root / layout.MEASURE_DIR).is_dir():
         return "wound"
@@ -99,7 +105,8 @@ def job_kind(manifest: dict[str, Any], root: Path) -> str | None:
     return None
 
 
-JOB_TITLES = {"rus": "Robotic ultrasound (RUS)", "wound": "Wound recording", None: "Scan"}
+JOB_TITLES = {"rus": "Robotic ultrasound (RUS)", "wound": "Wound recording",
+              "study": "Optimiser study (RUS sweep heights)", None: "Scan"}
 
 
 def _scene_generator(p: Path) -> str | None:

@@ -751,6 +751,8 @@ def test_wound_without_measure_json_says_not_measured(tmp_path, report_cli):
     (lambda r: write_measure(r, tissue={"red": 0.8, "yellow": 0.5, "black": 0.0}),
      "the tissue shares add up to 1.300"),
     (lambda r: write_measure(r, complete="yes"), "'complete' must be true or false"),
+    (lambda r: write_measure(r, tissue={"red": 0.5, "classified_share": 2}),
+     "tissue.classified_share must be within 0..1"),
     (lambda r: write_measure(r, units="mm"), "units must be 'm'"),
     (lambda r: (write_measure(r), (r / "measure" / "rim.json").unlink()),
      "no such file (the rim that measure.json names)"),
@@ -915,6 +917,19 @@ def test_unreadable_nbv_summary_makes_the_scan_incomplete_not_complete(tmp_path)
     assert sec.startswith("Scan incomplete: nbv/summary.json could not be read (") and \
         "not valid JSON" in sec
     assert any("Wound recording section skipped" in w for w in rep.warnings)
+
+
+def test_tissue_shares_of_the_classified_part_and_notes(tmp_path):
+    from surfcli.report.html import make_report
+
+    build_wound_run(tmp_path / "w")
+    write_measure(tmp_path / "w", notes=["length and width in the rim's own plane"],
+                  tissue={"red": 0.5, "yellow": 0.5, "black": 0.0, "classified_share": 0.8,
+                          "thresholds": "CIELAB"})
+    sec = _text(_section(make_report(tmp_path / "w").html, "clinician-wound"))
+    assert "red (granulation) 50 % of the classified bed area" in sec
+    assert "classified 80 % of the bed area has a colour class" in sec
+    assert "length and width in the rim's own plane" in sec
 
 
 def test_a_missing_sentence_beside_complete_true_still_makes_it_incomplete(tmp_path):

@@ -187,6 +187,9 @@ class MeasureDoc:
     measures: dict[str, Measure]
     tissue: dict[str, float] | None
     thresholds: str
+    classified_share: float | None
+    """Share of the bed area the colour classes cover (the shares are then of that part)."""
+    notes: list[str]
     rim: np.ndarray | None
     """(n, 3) float, metres, the closed rim polyline (first point not repeated)."""
     rim_source: str
@@ -250,7 +253,7 @@ def read_measure(ctx: Context) -> MeasureDoc | None:
             raise InputError(f"{p}: {name}.seen_fraction must be within 0..1, found {seen}")
         measures[str(name)] = Measure(str(name), value, unit, unc, seen,
                                       str(m.get("method") or ""))
-    tissue, thresholds = None, ""
+    tissue, thresholds, classified = None, "", None
     t = doc.get("tissue")
     if t is not None:
         if not isinstance(t, dict):
@@ -265,12 +268,20 @@ def read_measure(ctx: Context) -> MeasureDoc | None:
         if total > 1.0 + 1e-6:
             raise InputError(f"{p}: the tissue shares add up to {total:.3f}, more than 1")
         thresholds = str(t.get("thresholds") or "")
+        classified = _number(t.get("classified_share"), "tissue.classified_share", p)
+        if classified is not None and not 0.0 <= classified <= 1.0:
+            raise InputError(f"{p}: tissue.classified_share must be within 0..1, found "
+                             f"{classified}")
+    notes = doc.get("notes") or []
+    if not isinstance(notes, list) or not all(isinstance(n, str) for n in notes):
+        raise InputError(f"{p}: 'notes' must be a list of sentences")
     rim_info = doc.get("rim") if isinstance(doc.get("rim"), dict) else {}
     rim = None
     if rim_info.get("file"):
         rim = _read_rim(ctx, str(rim_info["file"]))
     fig = ctx.path(layout.MEASURE_FIGURE)
-    return MeasureDoc(p, complete, list(missing), measures, tissue, thresholds, rim,
+    return MeasureDoc(p, complete, list(missing), measures, tissue, thresholds, classified,
+                      list(notes), rim,
                       str(rim_info.get("source") or "?"), str(doc.get("skin_model") or ""),
                       str(doc.get("body_axis") or "unknown"), str(doc.get("input") or ""),
                       fig if fig.is_file() else None)
@@ -365,15 +376,19 @@ def _tissue_block(md: MeasureDoc) -> str:
     if md.tissue is None:
         return note("Tissue colour: not classified in measure.json.")
     bar, rows = [], []
+    of = "of the bed area" if md.classified_share is None else "of the classified bed area"
     for key, label, colour in TISSUE:
         v = md.tissue.get(key)
-        rows.append((label, "—" if v is None else f"{v * 100:.0f} % of the bed area"))
+        rows.append((label, "—" if v is None else f"{v * 100:.0f} % {of}"))
         if v:
             bar.append(f'<span style="width:{v * 100:.2f}%;background:{colour}" '
                        f'title="{esc(label)}"></span>')
     other = 1.0 - sum(v for v in md.tissue.values() if v is not None)
     if other > 0.005:
         rows.append(("other / unclassified", f"{other * 100:.0f} %"))
+    if md.classified_share is not None:
+        rows.append(("classified", f"{md.classified_share * 100:.0f} % of the bed area has a "
+                                   "colour class"))
     out = '<h3>Tissue colour</h3><div class="tissue-bar">' + "".join(bar) + "</div>"
     out += '<table class="kv clin-tissue">' + "".join(
         f'<tr data-tissue="{k}"><th>{esc(lab)}</th><td>{esc(val)}</td></tr>'
@@ -618,6 +633,8 @@ def wound_clinician_section(ctx: Context) -> Section | None:
                           "Uncertainty: from the reconstruction's noise and coverage "
                           "(measure.json). Seen: the share of what each number spans that the "
                           "scan recorded; a number from a partly seen wound under-states it."))
+        for n in md.notes:
+            parts.append(note(n))
         parts.append(_tissue_block(md))
         if md.rim is not None:
             n_fig = dict(ctx.figures)

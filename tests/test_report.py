@@ -734,6 +734,13 @@ def test_wound_without_measure_json_says_not_measured(tmp_path, report_cli):
     assert "Scan complete" in sec and "Scan incomplete" not in sec
     assert "Wound not measured: run surfcli measure RUN" in sec
     assert "fig-clin-wound" not in sec
+    # a measure that failed says why
+    _records(RunDir(tmp_path / "w"), [{"command": "measure", "exit_status": 1,
+                                       "error": "no wound rim found in the colour"}])
+    assert report_cli(tmp_path / "w").code == 0
+    sec = _text(_section((tmp_path / "w" / "report.html").read_text(), "clinician-wound"))
+    assert "Wound not measured (the last surfcli measure exited 1: no wound rim found in the " \
+           "colour): run surfcli measure RUN" in sec
 
 
 @pytest.mark.parametrize("edit,what", [

@@ -617,7 +617,11 @@ def wound_clinician_section(ctx: Context) -> Section | None:
         parts.append(f'<div class="alert warn">{esc(problem)}. Fix or delete the file and run '
                      "<code>surfcli measure RUN</code> again.</div>")
     elif md is None:
-        parts.append('<p class="not-measured">Wound not measured: run '
+        failed = _latest(ctx.manifest, "measure")
+        why = (f" (the last <code>surfcli measure</code> exited "
+               f"{esc(failed.get('exit_status'))}: {esc(failed.get('error') or 'no message')})"
+               if failed is not None and failed.get("exit_status") not in (0, None) else "")
+        parts.append(f'<p class="not-measured">Wound not measured{why}: run '
                      "<code>surfcli measure RUN</code>, then <code>surfcli report RUN</code>."
                      "</p>")
         keys.append(("wound measurements", "not measured"))

@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 SURFCLI := $(VENV)/bin/surfcli
 DEMO_RUN ?= runs/demo
 
-.PHONY: setup demo test fuzz bench sample-data table1 study-sweeps clean
+.PHONY: setup demo test examples fuzz bench sample-data table1 table2 study-sweeps study-nbv clean
 
 $(VENV)/.installed: pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
@@ -18,6 +18,11 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest tests
+
+# Every --help example run, the expensive ones (CEM, the scans, NBV, the sweeps study) too;
+# CI runs the rest (tests/test_help_examples.py).
+examples: setup
+	SURFCLI_EXAMPLES=all $(PY) -m pytest tests/test_help_examples.py
 
 # The property-based attack on every reader and on cheap commands' option values, 20 times
 # the CI run's cases (about 28,000), random rather than the CI run's fixed draws.
@@ -36,6 +41,14 @@ table1: setup
 WORKERS ?= 2
 study-sweeps: setup
 	SURFCLI=$(SURFCLI) PY=$(PY) WORKERS=$(WORKERS) SCHEDULER=$(SCHEDULER) bash recipes/study_sweeps.sh runs/sweeps
+
+# RUS paper Table II in simulation (recipes/usplan_table2.csv: 3 reconstructions x 2 legs x
+# 5 seeds) and the NBV rig x phantom study (recipes/nbv_rigs.csv), as batches.
+table2: setup
+	SURFCLI=$(SURFCLI) PY=$(PY) WORKERS=$(WORKERS) SCHEDULER=$(SCHEDULER) bash recipes/usplan_table2.sh runs/table2
+
+study-nbv: setup
+	SURFCLI=$(SURFCLI) PY=$(PY) WORKERS=$(WORKERS) SCHEDULER=$(SCHEDULER) bash recipes/nbv_rigs.sh runs/nbv_rigs
 
 sample-data: setup
 	bash recipes/sample_data.sh

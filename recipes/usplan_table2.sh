@@ -1,51 +1,30 @@
 #!/usr/bin/env bash
-# RUS paper Table II, in simulation: plan probe trajectories from three reconstructions of one
-# leg phantom -- constant sweeps at the lowest and highest heights and the BO-optimised sweep --
-# and measure each against the phantom's ground truth (vessel coverage, normal error).
-# Usage: recipes/usplan_table2.sh [RUN_ROOT] [SEED]
+# RUS paper Table II, in simulation: probe plans from three reconstructions of the leg
+# phantom -- constant sweeps 0.18 m and 0.36 m above the subject's top and the BO-optimised
+# sweep -- for each leg and 5 phantom seeds, measured against the phantom's ground truth
+# (vessel coverage of the plan). The rows are recipes/usplan_table2.csv (`scan --job rus`
+# rows with the optimiser and side set), run by `surfcli batch` on WORKERS Dask workers.
+# --resume: after an interruption only the unfinished rows run.
+# Usage: recipes/usplan_table2.sh [OUT]
 set -euo pipefail
-ROOT=${1:-runs/table2}
-SEED=${2:-0}
+OUT=${1:-runs/table2}
 S=${SURFCLI:-.venv/bin/surfcli}
-mkdir -p "$ROOT"
-SCENE="$ROOT/scene"
-[ -f "$SCENE/scene.json" ] || $S sim phantom leg --seed "$SEED" --out "$SCENE" >/dev/null
-RUN="$ROOT/run"
-rm -rf "$RUN"
-$S capture "$RUN" --scene "$SCENE" --pose 0,0,0.55 --name top --seed "$SEED" >/dev/null
-$S localize "$RUN" --capture top >/dev/null
-$S optimize "$RUN" --scene "$SCENE" --optimizer bo --seed "$SEED" --json > "$ROOT/optimize.json"
-top=$(python3 -c "import json; print(json.load(open('$RUN/localize/localize.json'))['start'][2])")
-for row in low:0.18 high:0.36 optimised:best; do
-  name=${row%%:*}; h=${row#*:}
-  if [ "$h" = best ]; then
-    $S capture "$RUN" --scene "$SCENE" --trajectory "$RUN/optimize/best.json" --name "$name" \
-      --seed "$SEED" --overwrite >/dev/null
-  else
-    z=$(python3 -c "print($top + $h)")
-    $S capture "$RUN" --scene "$SCENE" --sweep -0.3,0 0.35,0 --height "$z" --step 0.02 \
-      --name "$name" --seed "$SEED" --overwrite >/dev/null
-  fi
-  $S register "$RUN" --capture "$name" --method stitch >/dev/null
-  for side in left right; do
-    $S usplan "$RUN" --input "$RUN/register/$name/composite.ply" --side "$side" \
-      --scene "$SCENE" --json > "$ROOT/usplan_${name}_${side}.json" || true
-  done
-done
-python3 - "$ROOT" <<'PY'
-import json, sys, pathlib
-root = pathlib.Path(sys.argv[1])
-print(f"{'reconstruction':<12} {'side':<6} {'coverage':>9} {'median deg':>11} {'p95 deg':>8}")
+PY=${PY:-.venv/bin/python}
+$S batch recipes/usplan_table2.csv --out "$OUT" --workers "${WORKERS:-2}" --resume ${SCHEDULER:+--scheduler "$SCHEDULER"} >/dev/null || true
+$PY - "$OUT" <<'PY'
+import csv, sys, pathlib, math, statistics
+out = pathlib.Path(sys.argv[1])
+res = list(csv.DictReader((out / "results.csv").open()))
+num = lambda v: float(v) if v not in ("", None) else math.nan  # noqa: E731
+print("TABLE II  Probe plans from three reconstructions (surfcli, simulated d435i, 5 seeds)")
+print(f"{'reconstruction':<12} {'side':<6} {'ok/rows':>8} {'coverage mean':>14} {'min':>6} {'score mean':>11}")
 for name in ("low", "high", "optimised"):
     for side in ("left", "right"):
-        p = root / f"usplan_{name}_{side}.json"
-        try:
-            d = json.loads(p.read_text())
-        except Exception:
-            print(f"{name:<12} {side:<6} {'failed':>9}")
-            continue
-        e = d.get("evaluation") or {}
-        print(f"{name:<12} {side:<6} {e.get('vessel_coverage', float('nan')):>9.3f} "
-              f"{e.get('normal_error_median_deg', float('nan')):>11.2f} "
-              f"{e.get('normal_error_p95_deg', float('nan')):>8.2f}")
+        rows = [r for r in res if r["id"].startswith(f"{name}-{side}-")]
+        ok = [r for r in rows if r["status"] == "ok"]
+        cov = [num(r.get("vessel_coverage")) for r in ok]
+        sc = [num(r.get("score")) for r in ok]
+        f = lambda xs, g: f"{g(xs):.3f}" if xs else "n/a"  # noqa: E731
+        print(f"{name:<12} {side:<6} {len(ok):>4}/{len(rows):<3} {f(cov, statistics.mean):>14} "
+              f"{f(cov, min):>6} {f(sc, statistics.mean):>11}")
 PY

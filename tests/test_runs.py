@@ -290,3 +290,23 @@ def test_a_signal_during_compiled_code_is_an_interrupt(tmp_path):
             compiled()
     rec = run.read_manifest()["commands"][-1]
     assert rec["exit_status"] == 130 and rec["error"] == "interrupted", rec
+
+
+def test_choose_capture_prefers_the_only_registered_capture(tmp_path):
+    from surfcli.errors import InputError
+    from surfcli.runs.rundir import RunDir
+
+    run = RunDir(tmp_path / "run").ensure()
+    for name in ("final", "optimize_000", "top"):
+        (tmp_path / f"run/captures/{name}").mkdir(parents=True)
+        (tmp_path / f"run/captures/{name}/trajectory.json").write_text("{}")
+    with pytest.raises(InputError, match="3 captures"):
+        run.choose_capture(None)
+    with pytest.raises(InputError, match="3 captures"):  # none registered yet
+        run.choose_capture(None, registered=True)
+    (tmp_path / "run/register/final").mkdir(parents=True)
+    assert run.choose_capture(None, registered=True) == "final"
+    assert run.choose_capture("top", registered=True) == "top"
+    (tmp_path / "run/register/top").mkdir()
+    with pytest.raises(InputError, match="3 captures"):  # two registered: the user chooses
+        run.choose_capture(None, registered=True)

@@ -34,6 +34,7 @@ from typing import Any, Iterator
 
 from surfcli import __version__
 from surfcli.errors import InputError, SurfcliError, interrupt_in
+from surfcli.runs import layout
 from surfcli.runs.jsonio import dumps, read_json, write_json
 
 MANIFEST = "run.json"
@@ -116,9 +117,16 @@ class RunDir:
         return sorted(p.name for p in d.iterdir() if (p / "trajectory.json").is_file()) \
             if d.is_dir() else []
 
-    def choose_capture(self, name: str | None) -> str:
-        """The capture a stage reads: the one named, or the run's only one."""
+    def choose_capture(self, name: str | None, registered: bool = False) -> str:
+        """The capture a stage reads: the one named, or the run's only one. ``registered``:
+        of several, the only one that has been registered (``register/<name>/``), which is
+        the reconstruction a user scores or evaluates after ``register`` (a scan's
+        ``final``: its top frame and the optimiser's sweeps are never registered)."""
         names = self.captures()
+        if name is None and registered and len(names) > 1:
+            done = [n for n in names if (self.root / layout.REGISTER_DIR / n).is_dir()]
+            if len(done) == 1:
+                return done[0]
         if name is not None:
             if name not in names:
                 raise InputError(f"{self.root}: no capture {name!r}",

@@ -60,7 +60,7 @@ def load_reconstruction(run: RunDir, capture: str | None, input_path: str | Path
         return rec
     from surfcli.registration.composite import CompositeConfig, compose_capture
 
-    name = run.choose_capture(capture)
+    name = run.choose_capture(capture, registered=True)
     cdir = run.capture_dir(name)
     cluster = True if cluster is None else cluster
     # Clustering is done here, not by the composite, so that the mask is on the composite's

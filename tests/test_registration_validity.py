@@ -131,3 +131,30 @@ def test_degenerate_inputs_give_one_line_and_the_documented_code(cli, tmp_path):
         assert r.code == code, (other, r)
         assert msg in r.err and "Traceback" not in r.err
         assert len([ln for ln in r.err.strip().splitlines() if "error" in ln.lower()]) <= 1
+
+
+def test_icp_takes_open3ds_steps_and_recovers_a_known_motion():
+    """pairwise._icp (cKDTree, trees built once) against Open3D's registration_icp on a wavy
+    surface moved 3 deg / 5 mm: the same pose after the same steps, and the motion undone."""
+    import open3d as o3d
+
+    from surfcli.registration.pairwise import _icp, _Trees
+
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-0.1, 0.1, (2500, 2))
+    z = 0.02 * np.sin(25 * xy[:, 0]) * np.cos(18 * xy[:, 1])
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([xy, z])))
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    T = make_pose(Rotation.from_rotvec(np.radians(3) * np.array([0.3, -0.5, 0.81])).as_matrix(),
+                  [0.005, -0.002, 0.001])
+    src = o3d.geometry.PointCloud(tgt).transform(T)
+    reg = o3d.pipelines.registration
+    for it in (3, 40):
+        ref = reg.registration_icp(src, tgt, 0.01, np.eye(4),
+                                   reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(1e-7, 1e-7, it))
+        mine = _icp(src, tgt, 0.01, np.eye(4), it, 1e-7, _Trees())
+        np.testing.assert_allclose(mine.transformation, ref.transformation, atol=1e-9)
+        assert abs(mine.fitness - ref.fitness) < 1e-12
+        assert len(mine.correspondence_set) == len(ref.correspondence_set)
+    np.testing.assert_allclose(mine.transformation @ T, np.eye(4), atol=1e-6)

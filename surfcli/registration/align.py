@@ -27,7 +27,8 @@ import numpy as np
 
 from surfcli.errors import InputError, NoAnswerError
 from surfcli.registration.features import FeatureConfig, PreparedCloud, prepare
-from surfcli.registration.pairwise import PairwiseConfig, PairwiseResult, align_pair
+from surfcli.registration.pairwise import (PairwiseConfig, PairwiseResult, align_pair,
+                                          overlap_scores)
 from surfcli.registration.pose_graph import PoseGraphConfig, optimize
 from surfcli.runs.clouds import Cloud
 
@@ -183,8 +184,6 @@ def align_recordings(recordings: list[Recording], config: AlignConfig | None = N
     InputError
         Fewer than two recordings, or a recording too small to align.
     """
-    import open3d as o3d
-
     from surfcli.registration.composite import VoxelFusion
 
     config = (config or AlignConfig()).check()
@@ -225,19 +224,20 @@ def align_recordings(recordings: list[Recording], config: AlignConfig | None = N
         C = np.linalg.inv(C[reference]) @ C
     final: dict[tuple[int, int], tuple[float, float]] = {}
     if failed is None:
-        reg = o3d.pipelines.registration
         pc = config.pairwise
         for e in edges:
             if not e.ok or (e.source, e.target) in pruned:
                 continue
             T = np.linalg.inv(C[e.target]) @ C[e.source]
-            ev = reg.evaluate_registration(prepared[e.source].fine_subject,
-                                           prepared[e.target].fine_subject,
-                                           pc.fine_icp_distance_m, T)
-            final[(e.source, e.target)] = (float(ev.fitness), float(ev.inlier_rmse))
-            if ev.inlier_rmse > pc.max_rmse_m or ev.fitness < pc.min_fitness:
-                failed = (f"edge {e.source} -> {e.target} ends at fitness {ev.fitness:.3f}, "
-                          f"RMSE {1000 * ev.inlier_rmse:.2f} mm after the pose graph")
+            # The pair's own overlap rule: the larger of the two directions' matched shares
+            # (a small cloud inside a large one matches fully one way only).
+            f, fr, rmse, _ = overlap_scores(prepared[e.source], prepared[e.target], T,
+                                            pc.fine_icp_distance_m)
+            final[(e.source, e.target)] = (max(f, fr), rmse)
+            if rmse > pc.max_rmse_m or max(f, fr) < pc.min_fitness:
+                failed = (f"edge {e.source} -> {e.target} ends at fitness {max(f, fr):.3f}, "
+                          f"RMSE {1000 * rmse:.2f} mm "
+                          + ("after the pose graph" if use_graph else "on re-evaluation"))
     cloud = None
     if failed is None:
         fusion = VoxelFusion(config.output_voxel_m or config.features.fine_voxel_m)

@@ -19,6 +19,15 @@ Decisions where the paper is silent:
   distance. Each step stops when fitness and RMSE change relatively less than
   ``icp_relative_change``; ``icp_max_iterations`` is a safety bound only (an exact copy
   reaches its noise floor in 20-60 iterations).
+- **Polish below the paper's 5 mm.** The answer of the 5 mm step is refined at the fine
+  voxel and at half of it (``polish_distances_m``), as long as the gate stays above the
+  clouds' own noise (``polish_noise_ratio``). The two voxel clouds of one surface are two
+  samplings of it (a moved copy falls into other voxels), and at a 5 mm gate each point is
+  matched to neighbours up to two voxels away, across curvature: the minimum of the
+  point-to-plane sum then lies up to 0.7 mm from the true pose on the simulated wound, with
+  ICP converged (a thousand iterations end at the same pose). Within a voxel only the
+  neighbours that sample the same patch are matched, and an exact copy comes back within
+  hundredths of a millimetre. The checks are still measured at the 5 mm gate.
 - **Scored symmetrically.** A candidate's score is the mean of the matched shares in both
   directions at the fine distance, on the subject (the support plane's thinned points lie a
   plane voxel apart and score alike wherever they slide).
@@ -80,6 +89,13 @@ class PairwiseConfig:
     medium_max_iterations: int = 40
     """Safety bound of the medium-scale ICP of each start: a start in the right basin
     converges within it; one that does not is far off and is not refined further."""
+    polish_distances_m: tuple[float, ...] = (0.002, 0.001)
+    """ICP steps after the fine one, with these maximum correspondence distances (paper
+    silent): the fine voxel and half of it (see the module docstring, "Polish")."""
+    polish_noise_ratio: float = 3.0
+    """A polish step runs only when its distance is at least this many times the clouds'
+    own residual (``validity.own_residual``, the mean of both): on a cloud with 1 mm noise a
+    1 mm gate would keep the points whose noise happens to be small."""
     ransac_runs: int = 4
     """Independent RANSAC runs, seeds ``seed``, ``seed + 1``, ...: each is a start, and the
     agreement of their refined answers is evidence (``validity``). RANSAC on 2k coarse points
@@ -185,15 +201,89 @@ class PairwiseResult:
                 "information": self.information}
 
 
-def _icp(source, target, distance: float, init: np.ndarray, iterations: int,
-         relative: float = 1e-7):
-    import open3d as o3d
+@dataclass
+class IcpResult:
+    """What ``_icp`` returns (the fields of Open3D's ``RegistrationResult`` used here)."""
 
-    reg = o3d.pipelines.registration
-    return reg.registration_icp(
-        source, target, distance, init, reg.TransformationEstimationPointToPlane(),
-        reg.ICPConvergenceCriteria(relative_fitness=relative, relative_rmse=relative,
-                                   max_iteration=iterations))
+    transformation: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    correspondence_set: np.ndarray
+    """Indices of the matched source points."""
+    iterations: int = 0
+
+
+class _Trees:
+    """Points, normals and a ``cKDTree`` per Open3D cloud, built once per pair: every ICP
+    run, score and residual of a pair queries the same few clouds (Open3D's ICP and
+    ``evaluate_registration`` build a new tree on each call)."""
+
+    def __init__(self):
+        self._d: dict[int, tuple] = {}
+
+    def get(self, pcd):
+        from scipy.spatial import cKDTree
+
+        k = id(pcd)
+        if k not in self._d:
+            pts = np.asarray(pcd.points)
+            nrm = np.asarray(pcd.normals) if pcd.has_normals() else None
+            self._d[k] = (pcd, pts, nrm, cKDTree(pts))
+        return self._d[k][1:]
+
+
+def _euler_pose(x: np.ndarray) -> np.ndarray:
+    """The small motion (alpha, beta, gamma, tx, ty, tz) as a pose, R = Rz Ry Rx (Open3D's
+    ``TransformVector6dToMatrix4d``)."""
+    a, b, c = x[:3]
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    T = np.eye(4)
+    T[:3, :3] = [[cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa],
+                 [sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa],
+                 [-sb, cb * sa, cb * ca]]
+    T[:3, 3] = x[3:]
+    return T
+
+
+def _icp(source, target, distance: float, init: np.ndarray, iterations: int,
+         relative: float = 1e-7, trees: _Trees | None = None) -> IcpResult:
+    """Point-to-plane ICP (Chen and Medioni), Open3D's ``registration_icp`` step for step:
+    match each source point to its nearest target point within ``distance``, take one
+    Gauss-Newton step of ``sum ((T p - q) . n_q)^2``, and stop when fitness and RMSE both
+    change by less than ``relative`` or after ``iterations`` steps. The target's tree comes
+    from ``trees`` (built once per pair), a query of all points with scipy's ``cKDTree`` costs
+    a fifth of one Open3D iteration on these clouds (bench/bench_registration_suite.py)."""
+    trees = trees or _Trees()
+    P0 = trees.get(source)[0]
+    Q, N, tree = trees.get(target)
+    T = np.array(init, dtype=np.float64, copy=True)
+
+    def match(T):
+        P = P0 @ T[:3, :3].T + T[:3, 3]
+        d, j = tree.query(P, distance_upper_bound=distance, workers=-1)
+        ok = np.flatnonzero(np.isfinite(d))
+        if len(ok) == 0:
+            return P, ok, j[:0], 0.0, 0.0
+        return P, ok, j[ok], len(ok) / max(len(P0), 1), float(np.sqrt(np.mean(d[ok] ** 2)))
+
+    P, ok, j, fit, rmse = match(T)
+    k = 0
+    for k in range(1, iterations + 1):
+        if len(ok) < 6 or N is None:
+            break
+        p, n = P[ok], N[j]
+        J = np.hstack([np.cross(p, n), n])
+        r = np.einsum("ij,ij->i", p - Q[j], n)
+        try:
+            x = np.linalg.solve(J.T @ J, -(J.T @ r))
+        except np.linalg.LinAlgError:
+            break
+        T = _euler_pose(x) @ T
+        prev = (fit, rmse)
+        P, ok, j, fit, rmse = match(T)
+        if abs(prev[0] - fit) < relative and abs(prev[1] - rmse) < relative:
+            break
+    return IcpResult(T, fit, rmse, ok, k)
 
 
 def _stage(name: str, r) -> StageResult:
@@ -234,23 +324,68 @@ def _arrays(pcd) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(pcd.points), np.asarray(pcd.normals)
 
 
+def _tree(p: PreparedCloud, which: str = "subject"):
+    """A ``cKDTree`` of the fine cloud (``which="fine"``) or of its subject, built once per
+    prepared cloud: every score, residual and check of a pair queries the same trees (Open3D's
+    ``evaluate_registration`` builds a new one on each call)."""
+    from scipy.spatial import cKDTree
+
+    cache = p.__dict__.setdefault("_trees", {})
+    if which == "subject" and p.subject is None:
+        which = "fine"
+    if which not in cache:
+        cache[which] = cKDTree(np.asarray((p.fine if which == "fine" else p.subject).points))
+    return cache[which]
+
+
 def _own_noise(p: PreparedCloud) -> float:
     cache = p.__dict__
     if "_own_noise" not in cache:
-        cache["_own_noise"] = own_residual(*_arrays(p.fine_subject))
+        cache["_own_noise"] = own_residual(*_arrays(p.fine_subject), tree=_tree(p))
     return cache["_own_noise"]
+
+
+def _matched(points: np.ndarray, tree, T: np.ndarray, distance: float):
+    """Share of ``points`` (after ``T``) with a tree point within ``distance``, the RMSE of
+    those distances and their count: Open3D's ``evaluate_registration`` (fitness,
+    inlier_rmse, correspondences) on a tree built once."""
+    d, _ = tree.query(points @ T[:3, :3].T + T[:3, 3], distance_upper_bound=distance,
+                      workers=-1)
+    d = d[np.isfinite(d)]
+    if len(points) == 0 or len(d) == 0:
+        return 0.0, 0.0, 0
+    return len(d) / len(points), float(np.sqrt(np.mean(d * d))), int(len(d))
 
 
 def _score(source: PreparedCloud, target: PreparedCloud, T: np.ndarray, distance: float):
     """Matched shares in both directions on the subjects, and the forward inlier RMSE."""
-    import open3d as o3d
+    f, rmse, n = _matched(np.asarray(source.fine_subject.points), _tree(target), T, distance)
+    b, _, _ = _matched(np.asarray(target.fine_subject.points), _tree(source),
+                       np.linalg.inv(T), distance)
+    return float(f), float(b), float(rmse), int(n)
 
-    reg = o3d.pipelines.registration
-    f = reg.evaluate_registration(source.fine_subject, target.fine_subject, distance, T)
-    b = reg.evaluate_registration(target.fine_subject, source.fine_subject, distance,
-                                  np.linalg.inv(T))
-    return float(f.fitness), float(b.fitness), float(f.inlier_rmse), int(len(
-        f.correspondence_set))
+
+def overlap_scores(source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
+                   distance: float) -> tuple[float, float, float, int]:
+    """Matched share of the source's subject points (after ``T``) within ``distance`` of
+    the target's, the same share of the target's, the forward inlier RMSE (m) and the
+    forward match count: the measure of the ``overlap`` and ``rmse`` checks."""
+    return _score(source, target, T, distance)
+
+
+def _polish(source, target, T: np.ndarray, config: PairwiseConfig, own: float, it: int,
+            rel: float, name: str, stages: list, trees: _Trees) -> np.ndarray:
+    """The polish steps (module docstring) from ``T``; a step that matches fewer than
+    ``validity.min_correspondences`` points is no evidence and ends the polishing."""
+    for d in config.polish_distances_m:
+        if not (np.isfinite(own) and d >= config.polish_noise_ratio * own):
+            break
+        r = _icp(source, target, d, T, it, rel, trees)
+        if len(r.correspondence_set) < config.validity.min_correspondences:
+            break
+        stages.append(_stage(f"{name}_{1000 * d:g}mm", r))
+        T = np.asarray(r.transformation).copy()
+    return T
 
 
 def align_pair(source: PreparedCloud, target: PreparedCloud, config: PairwiseConfig | None = None,
@@ -279,6 +414,7 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
     stages: list[StageResult] = []
     it, rel = config.icp_max_iterations, config.icp_relative_change
     src_m, tgt_m = _medium(source, config.medium_voxel_m), _medium(target, config.medium_voxel_m)
+    trees = _Trees()
     centre, radius = centre_and_radius(np.asarray(source.fine_subject.points))
 
     # -- starts: (name, origin, T). Starts with one origin are not independent. ----------
@@ -288,8 +424,8 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
     # step's reach. On the medium cloud with the thinned support plane: on the coarse subject
     # alone a leg's roll is free and this step turned it by 20 deg.
     d = config.ransac_distance_voxels * coarse_voxel_m
-    pr = _icp(src_m, tgt_m, 2.0 * d, np.eye(4), it, 1e-6)
-    pr = _icp(src_m, tgt_m, d, np.asarray(pr.transformation), it, 1e-6)
+    pr = _icp(src_m, tgt_m, 2.0 * d, np.eye(4), it, 1e-6, trees)
+    pr = _icp(src_m, tgt_m, d, np.asarray(pr.transformation), it, 1e-6, trees)
     stages.append(_stage("prior_wide_icp", pr))
     if not (trusted_prior and _beyond_prior(source, np.asarray(pr.transformation), config)):
         starts.append(("prior_wide_icp", "prior", np.asarray(pr.transformation).copy()))
@@ -312,7 +448,7 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
     cands: list[dict[str, Any]] = []
     for name, origin, init in starts:
         r = _icp(src_m, tgt_m, config.coarse_icp_distance_m, init,
-                 config.medium_max_iterations, rel)
+                 config.medium_max_iterations, rel, trees)
         T = np.asarray(r.transformation).copy()
         for c in cands:
             if pose_distance(T, c["T"], centre, radius) < vc.agree_m * 2:
@@ -338,9 +474,9 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
     chosen = [c for c in cands[:max(1, config.refine_candidates)]
               if c is cands[0] or c["score"] >= 0.5 * cands[0]["score"]]
     for c in chosen:
-        a = _icp(src_c, tgt_c, config.coarse_icp_distance_m, c["T"], it, rel)
+        a = _icp(src_c, tgt_c, config.coarse_icp_distance_m, c["T"], it, rel, trees)
         b = _icp(source.fine, target.fine, config.fine_icp_distance_m,
-                 np.asarray(a.transformation), it, rel)
+                 np.asarray(a.transformation), it, rel, trees)
         T = np.asarray(b.transformation).copy()
         f, fr, rmse, n = _score(source, target, T, config.fine_icp_distance_m)
         refined.append({**c, "T": T, "fitness_f": f, "fitness_r": fr, "rmse": rmse, "n": n,
@@ -358,8 +494,13 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
         else:
             merged.append(c)
     best = merged[0]
-    T = best["T"]
     stages += [best["stage_coarse"], best["stage_fine"]]
+    own = float(np.nanmean([_own_noise(source), _own_noise(target)]))
+    T = _polish(source.fine, target.fine, best["T"], config, own, it, rel, "polish_icp", stages,
+                trees)
+    if T is not best["T"]:
+        f, fr, rmse, n = _score(source, target, T, config.fine_icp_distance_m)
+        best.update(T=T, fitness_f=f, fitness_r=fr, rmse=rmse, n=n, score=0.5 * (f + fr))
     rival = max((c["score"] for c in merged[1:]), default=0.0)
     # Unrefined candidates are compared at the coarse distance (a rival that is only
     # near-right there is still a rival).
@@ -368,16 +509,20 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
     # -- evidence ---------------------------------------------------------------------
     # From the answer's inverse a right answer converges in a few iterations; a wrong one
     # moves away, which a bounded run shows as well.
+    # The backward run takes the same steps as the forward one (5 mm, then the polish).
     back = _icp(target.fine, source.fine, config.fine_icp_distance_m, np.linalg.inv(T),
-                min(it, 30), rel)
+                min(it, 30), rel, trees)
     stages.append(_stage("backward_fine_icp", back))
-    fb = pose_distance(T, np.linalg.inv(np.asarray(back.transformation)), centre, radius)
+    T_back = _polish(target.fine, source.fine, np.asarray(back.transformation).copy(), config,
+                     own, min(it, 30), rel, "backward_polish_icp", stages, trees)
+    fb = pose_distance(T, np.linalg.inv(T_back), centre, radius)
     sp, sn = _arrays(source.fine_subject)
     tp, tn = _arrays(target.fine_subject)
-    cross, mp, mn = cross_residual(sp, tp, tn, T, config.fine_icp_distance_m)
-    own = float(np.nanmean([_own_noise(source), _own_noise(target)]))
+    cross, mp, mn = cross_residual(sp, tp, tn, T, config.fine_icp_distance_m,
+                                   tgt_tree=_tree(target))
     fp, fpn = _arrays(source.fine)
-    _, hp, hn = cross_residual(fp, *_arrays(target.fine), T, config.fine_icp_distance_m)
+    _, hp, hn = cross_residual(fp, *_arrays(target.fine), T, config.fine_icp_distance_m,
+                               tgt_tree=_tree(target, "fine"))
     cond, eig = conditioning(hp, hn)
     info = np.asarray(o3d.pipelines.registration.get_information_matrix_from_point_clouds(
         source.fine, target.fine, config.fine_icp_distance_m, T)) if with_information \

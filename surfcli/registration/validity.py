@@ -106,27 +106,32 @@ def pose_distance(T1: np.ndarray, T2: np.ndarray, centre: np.ndarray, radius: fl
     return moved + rotation_angle(np.eye(3), D[:3, :3]) * radius
 
 
-def own_residual(points: np.ndarray, normals: np.ndarray) -> float:
+def own_residual(points: np.ndarray, normals: np.ndarray, tree=None) -> float:
     """Median distance of each point from the tangent plane of its nearest other point in
-    the same cloud, metres: the noise plus sampling floor of a cloud."""
+    the same cloud, metres: the noise plus sampling floor of a cloud. ``tree``: a
+    ``scipy.spatial.cKDTree`` of ``points`` already built (one tree serves every query of a
+    cloud)."""
     from scipy.spatial import cKDTree
 
     if len(points) < 2:
         return float("nan")
-    _, j = cKDTree(points).query(points, k=2, workers=-1)
+    _, j = (tree or cKDTree(points)).query(points, k=2, workers=-1)
     j = j[:, 1]
     return float(np.median(np.abs(np.einsum("ij,ij->i", points - points[j], normals[j]))))
 
 
 def cross_residual(src_points: np.ndarray, tgt_points: np.ndarray, tgt_normals: np.ndarray,
-                   T: np.ndarray, distance: float) -> tuple[float, np.ndarray, np.ndarray]:
+                   T: np.ndarray, distance: float, tgt_tree=None
+                   ) -> tuple[float, np.ndarray, np.ndarray]:
     """Median point-to-plane distance of the transformed source points that have a target
     point within ``distance``, and those matches (source points after ``T``, target normals).
+    ``tgt_tree``: a ``cKDTree`` of ``tgt_points`` already built.
     """
     from scipy.spatial import cKDTree
 
     p = src_points @ T[:3, :3].T + T[:3, 3]
-    d, j = cKDTree(tgt_points).query(p, distance_upper_bound=distance, workers=-1)
+    d, j = (tgt_tree or cKDTree(tgt_points)).query(p, distance_upper_bound=distance,
+                                                   workers=-1)
     ok = np.isfinite(d)
     if not ok.any():
         return float("nan"), p[:0], tgt_normals[:0]

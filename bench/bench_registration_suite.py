@@ -9,8 +9,9 @@ and symmetric shapes that must be refused. Counts false "ok" (ok with an error a
 
 ``SURFCLI_SUITE_CASES`` (default 242: 11 rounds of 22) sets the number of cases,
 ``SURFCLI_SUITE_POINTS`` (default 12,000) the points each scan is thinned to and
-``SURFCLI_SUITE_WORKERS`` (default 2) the processes that run them; every case's row is written
-to ``bench/out/registration_suite.jsonl`` as it finishes."""
+``SURFCLI_SUITE_WORKERS`` (default 2) the processes that run them,
+``SURFCLI_SUITE_PAIR_REPEATS`` (default 1) the repeats of the mug-pair timing; every case's row
+is written to ``bench/out/registration_suite.jsonl`` as it finishes."""
 
 from __future__ import annotations
 
@@ -100,18 +101,6 @@ def run() -> list[dict]:
 
     n = int(os.environ.get("SURFCLI_SUITE_CASES", "242"))
     rows = []
-    if PCL.is_dir():
-        load0 = os.getloadavg()[0]
-        prep, new, ref, out, n_mug = _pair_seconds()
-        fmt = {k: f"{'ok' if v[0] else 'failed'} {v[1]:.4f} deg / {1000 * v[2]:.3f} mm"
-               for k, v in out.items()}
-        rows += [
-            {"name": "mug scan vs moved copy: prepare both clouds", "value": prep, "unit": "s",
-             "target": "-", "note": f"{n_mug:,} points each; load {load0:.0f} on 2 cores"},
-            {"name": "mug scan vs moved copy: align_pair", "value": new, "unit": "s",
-             "target": "a few s", "reference": ref, "ratio": ref / new,
-             "note": f"Open3D's ICP and evaluation in the same pipeline {ref:.1f} s "
-                     f"({ref / new:.1f}x); answers {fmt['new']} vs {fmt['open3d']}"}]
     npts = int(os.environ.get("SURFCLI_SUITE_POINTS", "12000"))
     workers = int(os.environ.get("SURFCLI_SUITE_WORKERS", "2"))
     scans = load_scans(PCL if PCL.is_dir() else None, max_points=npts)
@@ -165,4 +154,18 @@ def run() -> list[dict]:
         rows.append({"name": f"ok / cases, rotation {row[0]}", "value": " ".join(row[1:-1]),
                      "unit": "overlap 0.30-0.45, 0.45-0.65, 0.65-0.99, exact copy",
                      "target": "-", "note": f"all {row[-1]}"})
+    # The timing last: the suite's rows are the ones that must not be lost to a time limit.
+    if PCL.is_dir():
+        load0 = os.getloadavg()[0]
+        prep, new, ref, out, n_mug = _pair_seconds(repeats=int(os.environ.get(
+            "SURFCLI_SUITE_PAIR_REPEATS", "1")))
+        fmt = {k: f"{'ok' if v[0] else 'failed'} {v[1]:.4f} deg / {1000 * v[2]:.3f} mm"
+               for k, v in out.items()}
+        rows += [
+            {"name": "mug scan vs moved copy: prepare both clouds", "value": prep, "unit": "s",
+             "target": "-", "note": f"{n_mug:,} points each; load {load0:.0f} on 2 cores"},
+            {"name": "mug scan vs moved copy: align_pair", "value": new, "unit": "s",
+             "target": "a few s", "reference": ref, "ratio": ref / new,
+             "note": f"Open3D's ICP and evaluation in the same pipeline {ref:.1f} s "
+                     f"({ref / new:.1f}x); answers {fmt['new']} vs {fmt['open3d']}"}]
     return rows

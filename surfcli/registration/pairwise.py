@@ -250,9 +250,12 @@ def _icp(source, target, distance: float, init: np.ndarray, iterations: int,
     """Point-to-plane ICP (Chen and Medioni), Open3D's ``registration_icp`` step for step:
     match each source point to its nearest target point within ``distance``, take one
     Gauss-Newton step of ``sum ((T p - q) . n_q)^2``, and stop when fitness and RMSE both
-    change by less than ``relative`` or after ``iterations`` steps. The target's tree comes
-    from ``trees`` (built once per pair), a query of all points with scipy's ``cKDTree`` costs
-    a fifth of one Open3D iteration on these clouds (bench/bench_registration_suite.py)."""
+    change by less than ``relative`` or after ``iterations`` steps (the same update and stop
+    rule, so the same poses: tests/test_registration_validity.py). The target's tree comes
+    from ``trees``, built once per pair; a query of every source point with scipy's
+    ``cKDTree`` took 13 ms where one Open3D iteration took 69 ms (12k-point milk-carton pair,
+    10 mm gate, loaded 2-core machine); the whole pair against Open3D's ICP is timed in
+    bench/bench_registration_suite.py."""
     trees = trees or _Trees()
     P0 = trees.get(source)[0]
     Q, N, tree = trees.get(target)

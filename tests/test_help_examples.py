@@ -237,10 +237,7 @@ def _jq(filt: str, out: str) -> None:
 
 
 # Examples that fail today, with the reason; each is a defect to mend, not an expectation.
-KNOWN = {
-    "surfcli register runs/b --input bun0.pcd --input bun4.pcd --coarse-voxel 0.005":
-        "registration refuses the bunny pair: the reverse alignment lands 129 mm away",
-}
+KNOWN: dict[str, str] = {}
 
 CASES = [pytest.param(ex, id=ex, marks=[pytest.mark.slow] + (
     [] if ALL or ex not in EXPENSIVE else

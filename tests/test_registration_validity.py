@@ -158,3 +158,21 @@ def test_icp_takes_open3ds_steps_and_recovers_a_known_motion():
         assert abs(mine.fitness - ref.fitness) < 1e-12
         assert len(mine.correspondence_set) == len(ref.correspondence_set)
     np.testing.assert_allclose(mine.transformation @ T, np.eye(4), atol=1e-6)
+
+
+def test_the_bunny_pair_lands_on_stanfords_published_alignment(cli, tmp_path):
+    """PCL's bun0.pcd and bun4.pcd are Stanford's bun000 and bun045 scans, 397 and 5k points
+    about 5 mm apart. Stanford's bun.conf gives bun045's alignment to bun000: translation
+    (-0.0520211, -0.000383981, -0.0109223) m, a turn of 34.27 deg about the vertical (y)
+    axis (quaternion (0.00548449, -0.294635, -0.0038555, 0.955586)). The pair registers, every
+    check passes, and the pose is that one."""
+    r = cli("register", tmp_path / "run", "--input", needs_pcl("bun0.pcd"), "--input",
+            needs_pcl("bun4.pcd"), "--coarse-voxel", "0.005", "--json")
+    assert r.code == 0, r
+    edge, = json.loads(r.out)["edges"]
+    assert edge["status"] == "ok" and all(c["passed"] for c in edge["checks"])
+    T = np.asarray(edge["target_T_source"])
+    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    assert np.degrees(np.linalg.norm(rotvec)) == pytest.approx(34.27, abs=1.0)
+    assert abs(rotvec[1]) / np.linalg.norm(rotvec) > 0.99  # about the vertical axis
+    assert np.linalg.norm(T[:3, 3] - (-0.0520211, -0.000383981, -0.0109223)) < 0.003

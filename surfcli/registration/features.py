@@ -113,6 +113,7 @@ def _normals(pcd, radius: float, max_nn: int, viewpoint) -> None:
     import open3d as o3d
 
     if not pcd.has_normals():
+        radius = _sparse_radius(np.asarray(pcd.points), radius)
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
         n = np.asarray(pcd.normals)
         p = np.asarray(pcd.points)
@@ -123,6 +124,23 @@ def _normals(pcd, radius: float, max_nn: int, viewpoint) -> None:
         pcd.normals = o3d.utility.Vector3dVector(n)
     else:
         pcd.normalize_normals()
+
+
+def _sparse_radius(points: np.ndarray, radius: float, k: int = 6, factor: float = 1.25,
+                   sample: int = 2000) -> float:
+    """``radius``, or on a cloud sparser than it (the median distance to the ``k``-th
+    neighbour beyond it) ``factor`` x that distance, so a normal has neighbours to come
+    from. A surface sampled at the fine voxel has its 6th neighbour at about 1.4 voxels,
+    inside the configured 2 voxels, and keeps it; a scan 5 mm apart (PCL's bunny, 397
+    points) would otherwise get its normals from one neighbour, i.e. none."""
+    from scipy.spatial import cKDTree
+
+    if len(points) <= k:
+        return radius
+    idx = np.linspace(0, len(points) - 1, min(sample, len(points))).astype(int)
+    d, _ = cKDTree(points).query(points[idx], k=k + 1)
+    dk = float(np.median(d[:, k]))
+    return radius if dk <= radius else factor * dk
 
 
 def _drop_near(pcd, kept_fine, radius: float):

@@ -13,8 +13,9 @@ cannot exist on a test machine), which must fail with their one-line error and e
 
 The examples that take minutes on two cores (the paper's 70-sweep CEM, the full and the quick
 scan, NBV, the sweeps study of 30 rows, the hardware moves of a whole optimisation) are marked
-``EXPENSIVE`` and run only with ``SURFCLI_EXAMPLES=all`` (``make examples``); CI runs the rest.
-A new example is in the CI tier unless it is listed there.
+``EXPENSIVE``, and a few that repeat a path another example of the same command runs are
+marked ``REPEATS``; both run only with ``SURFCLI_EXAMPLES=all`` (``make examples``). CI runs
+the rest; a new example is in the CI tier unless it is listed.
 """
 
 from __future__ import annotations
@@ -53,6 +54,20 @@ EXPENSIVE = {
         "30 optimisations",
     "surfcli optimize runs/a --scene scenes/cyl --optimizer constant --robot free":
         "19 constant sweeps",
+}
+
+# Examples whose command CI already runs through another of its examples, that cost seconds
+# each (a composite built, a probe plan made): run by `make examples`, to keep CI's suite
+# under its ten minutes.
+REPEATS = {
+    "surfcli score runs/a --capture sweep": "score's composite path: the $(register) example",
+    "surfcli score runs/a --capture sweep --drop-metric 3 --name sweep-no-m3":
+        "score's composite path: the $(register) example",
+    "surfcli usplan runs/a --side right --robot ur5e --scene scenes/leg --json":
+        "usplan's sim path: --side left",
+    "surfcli usplan runs/b --rig hardware --rig-file rig.json --execute":
+        "usplan's hardware path: the dry run",
+    "surfcli localize runs/a --capture top --json | jq .start": "localize runs/a",
 }
 
 # (exit code, words the one-line error must contain)
@@ -121,7 +136,6 @@ def world(tmp_path_factory):
         _ok("capture", "runs/a", "--scene", "scenes/pu", "--trajectory", views,
             "--name", "views")
         shutil.copytree("runs/a", "runs/demo")
-        _ok("report", "runs/demo")
         # eval's "cloud.ply": the venous wound's surface sampled, noisy and slightly moved
         from surfcli.geometry.sampling import sample_mesh_uniform
         from surfcli.rig.sim.scene import load_scene
@@ -239,9 +253,17 @@ def _jq(filt: str, out: str) -> None:
 # Examples that fail today, with the reason; each is a defect to mend, not an expectation.
 KNOWN: dict[str, str] = {}
 
-CASES = [pytest.param(ex, id=ex, marks=[pytest.mark.slow] + (
-    [] if ALL or ex not in EXPENSIVE else
-    [pytest.mark.skip(reason=f"expensive ({EXPENSIVE[ex]}): SURFCLI_EXAMPLES=all")]) + (
+def _tier(ex: str) -> list:
+    if ALL:
+        return []
+    if ex in EXPENSIVE:
+        return [pytest.mark.skip(reason=f"expensive ({EXPENSIVE[ex]}): SURFCLI_EXAMPLES=all")]
+    if ex in REPEATS:
+        return [pytest.mark.skip(reason=f"CI runs {REPEATS[ex]}: SURFCLI_EXAMPLES=all")]
+    return []
+
+
+CASES = [pytest.param(ex, id=ex, marks=[pytest.mark.slow] + _tier(ex) + (
     [pytest.mark.xfail(reason=KNOWN[ex], strict=True)] if ex in KNOWN else []))
     for _, ex in EXAMPLES]
 

@@ -517,7 +517,7 @@ def test_command_on_a_capture_writes_everything(localize_cli, tmp_path):
     from surfcli.runs.jsonio import read_json
 
     run = _write_capture(tmp_path / "run")
-    r = localize_cli("localize", run.root, "--json")
+    r = localize_cli("localize", run.root, "--figure", "--json")
     assert r.code == 0, r
     out = json.loads(r.out)
     assert out["frame"] == "base"
@@ -541,6 +541,13 @@ def test_command_on_a_capture_writes_everything(localize_cli, tmp_path):
     r2 = localize_cli("localize", run.root, "--frames", "all", "--json")
     assert r2.code == 0, r2
     assert np.allclose(json.loads(r2.out)["start"], out["start"], atol=0.01)
+    # without --figure no figure is drawn (and the first run's, now stale, is gone); report
+    # draws it from the step's outputs
+    assert not (d / "localize.png").exists()
+    from surfcli.report.localize_figure import localize_figure_png
+
+    png = localize_figure_png(d)
+    assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10000
 
 
 def test_command_input_file_and_its_errors(localize_cli, tmp_path, rng):

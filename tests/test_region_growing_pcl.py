@@ -128,3 +128,30 @@ def test_region_growing_matches_pcl_label_dump(name):
                            min_cluster_size=50)
     assert r.n_clusters == int(ref["n_clusters"])
     assert adjusted_rand_index(r.labels, ref["labels"]) >= 0.9999
+
+
+@pytest.mark.parametrize("case", ["random", "ties", "adversary"])
+def test_compiled_std_sort_is_gccs(case):
+    """The compiled sort of the region-merging loop (region_growing_jit) moves ties as
+    GCC 12's std::sort does, heapsort fallback included."""
+    from surfcli.rus.region_growing_jit import std_sort_order_jit
+
+    d = np.load(REF / "gcc12_std_sort.npz")
+    np.testing.assert_array_equal(std_sort_order_jit(d[f"keys_{case}"]), d[f"order_{case}"])
+
+
+def test_compiled_and_numpy_region_growing_agree_on_tied_grid(rng):
+    """Steps 2-4 compiled (PCL's loops) and as numpy steps: the same segments, regions and
+    clusters, on a grid where growing, merging and the small-region sort all meet ties."""
+    pts = _grid(40, 30, 2).astype(np.float64)
+    col = np.where(pts[:, :1] < 0.1, [[200, 40, 40]], [[40, 40, 200]])
+    col = np.clip(col + rng.integers(-9, 10, col.shape), 0, 255).astype(np.uint8)
+    knn = knn_graph(pts, 100, exact_cuts=(30,))
+    for min_size in (20, 50, 400):
+        a = region_growing_rgb(pts, col, knn=knn, min_cluster_size=min_size)
+        b = region_growing_rgb(pts, col, knn=knn, min_cluster_size=min_size, compiled=False)
+        np.testing.assert_array_equal(a.labels, b.labels)
+        np.testing.assert_array_equal(a.segments, b.segments)
+        assert (a.n_segments, a.n_regions, a.n_clusters) == (b.n_segments, b.n_regions,
+                                                             b.n_clusters)
+        assert a.n_segments > a.n_regions > a.n_clusters >= 1

@@ -26,19 +26,22 @@ from surfcli.stages.localize import Config
 @click.option("--keep-support", is_flag=True,
               help="Let Eq. 1 choose among all clusters, the supporting plane included "
                    "(the paper's rule alone).")
+@click.option("--figure/--no-figure", default=False, show_default=True,
+              help="Draw localize/localize.png now (matplotlib, a few seconds); without it "
+                   "'surfcli report' draws the same figure from the step's outputs.")
 @field_option(Config, "sweep_height_m", "--sweep-height", type=float)
 @field_option(L, "seed", "--seed", type=int)
 @json_option
 def localize(run_dir, capture, input, units, frames, input_frame, voxel_m, distance_threshold_m,
              point_color_threshold, region_color_threshold, min_cluster_size, alpha,
-             curvature_term, keep_support, sweep_height_m, seed, as_json) -> None:
+             curvature_term, keep_support, figure, sweep_height_m, seed, as_json) -> None:
     """Cluster the cloud, select the subject (Eq. 1) and write RUN_DIR/localize/.
 
     Outputs: clusters.ply (downsampled cloud with label, curvature, subject), subject.ply,
     localize.json (hull, principal axis, centroid, start and end points, cluster table;
-    schema surfcli/localize@1), localize.png (top view, as the paper's Fig. 3 and 4) and,
-    for a capture, sweep.json (a straight sweep from start to end that 'surfcli capture
-    --trajectory' records). Positions are in the base frame for a capture and --input-frame
+    schema surfcli/localize@1), with --figure localize.png (top view, as the paper's Fig. 3
+    and 4; 'surfcli report' draws it otherwise) and, for a capture, sweep.json (a straight
+    sweep from start to end that 'surfcli capture --trajectory' records). Positions are in the base frame for a capture and --input-frame
     base, else in the support frame (z = normal of the supporting plane); localize.json
     says which.
 
@@ -59,5 +62,6 @@ def localize(run_dir, capture, input, units, frames, input_frame, voxel_m, dista
     result = stage.run(RunDir(run_dir), Config(capture=capture, input=input, units=units,
                                                frames=frames,
                                                input_frame=input_frame,
-                                               sweep_height_m=sweep_height_m, localize=cfg))
+                                               sweep_height_m=sweep_height_m, localize=cfg,
+                                               figure=figure))
     print_result(result, as_json)

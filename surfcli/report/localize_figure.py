@@ -49,10 +49,43 @@ def cluster_palette(n: int) -> np.ndarray:
 def draw_localize_figure(result: "LocalizeResult", path: str | Path, title: str | None = None,
                          dpi: int = 110) -> Path:
     """Draw the figure of ``result`` into ``path`` (PNG) and return the path."""
-    import matplotlib
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        _render(result, tmp, title, dpi)
+    return path
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+
+def localize_figure_png(localize_dir: str | Path, dpi: int = 110) -> bytes:
+    """The PNG bytes of the figure of a finished ``localize`` step, drawn from its
+    ``clusters.ply`` and ``localize.json`` (for ``report`` when the step ran without
+    ``--figure``). The same panels as :func:`draw_localize_figure`."""
+    import io
+    from types import SimpleNamespace
+
+    from surfcli.runs.clouds import read_cloud
+    from surfcli.runs.jsonio import read_json
+
+    d = Path(localize_dir)
+    doc = read_json(d / "localize.json", "localize", 1)
+    cloud = read_cloud(d / "clusters.ply")
+    labels = np.asarray(cloud.attributes["label"]).astype(np.int64)
+    subject = np.asarray(cloud.attributes["subject"]).astype(bool)
+    arr = lambda k: np.asarray(doc[k], float)  # noqa: E731
+    result = SimpleNamespace(
+        points=cloud.points, colors=cloud.colors, labels=labels, subject_mask=subject,
+        n_clusters=int(doc["n_clusters"]), subject_label=int(doc["subject_label"]),
+        clusters=[SimpleNamespace(eligible=bool(c["eligible"])) for c in doc["clusters"]],
+        hull=arr("hull").reshape(-1, 2), centroid=arr("centroid"), axis=arr("axis"),
+        start=arr("start"), end=arr("end"), sweep_length=float(doc["sweep_length_m"]),
+        frame=doc["frame"], config=SimpleNamespace(voxel_m=float(doc["config"]["voxel_m"])))
+    buf = io.BytesIO()
+    _render(result, buf, None, dpi)
+    return buf.getvalue()
+
+
+def _render(result, out, title: str | None, dpi: int) -> None:
+    """Draw the three panels of ``result`` into ``out`` (a path or a binary file) as PNG."""
+    # A bare Figure (no pyplot): Agg renders it, and no global figure manager holds it.
     from matplotlib.figure import Figure
 
     pts, labels = result.points, result.labels
@@ -113,8 +146,4 @@ def draw_localize_figure(result: "LocalizeResult", path: str | Path, title: str 
     fig.suptitle(title or f"localize: top view of the {result.frame} frame (z up)",
                  fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close("all")
-    return path
+    fig.savefig(out, format="png")

@@ -203,10 +203,17 @@ def localize_section(ctx: Context) -> Section | None:
             ("sweep length", cm(doc.get("sweep_length_m"))),
             ("time", secs(sum(v for v in doc.get("timings_s", {}).values() if _finite(v))))]
     body = kv_table(rows)
+    caption = ("(a) the cloud, (b) the clusters, (c) the subject with its centroid, "
+               "principal axis, hull, start and end (RUS Fig. 3, 4)")
     if (d / "localize.png").is_file():
-        body += ctx.png(d / "localize.png", "localize/localize.png: (a) the cloud, (b) the "
-                        "clusters, (c) the subject with its centroid, principal axis, hull, "
-                        "start and end (RUS Fig. 3, 4)")
+        body += ctx.png(d / "localize.png", f"localize/localize.png: {caption}")
+    elif (d / "clusters.ply").is_file():
+        # localize ran without --figure: draw it here from the step's own outputs.
+        from surfcli.report.localize_figure import localize_figure_png
+
+        ctx.inputs.append(d / "clusters.ply")
+        body += png_figure(localize_figure_png(d), f"localize (drawn by report from "
+                           f"localize/clusters.ply): {caption}", alt="localize figure")
     return Section("localize", "Localize: the subject and the sweep", body,
                    [("sweep length", cm(doc.get("sweep_length_m"))),
                     ("subject (localize)", f"{num(doc.get('subject_points'))} points")])

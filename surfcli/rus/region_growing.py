@@ -236,7 +236,8 @@ def region_growing_rgb(points: np.ndarray, colors: np.ndarray, *,
                        max_cluster_size: int | None = None,
                        neighbours: int = 30,
                        region_neighbours: int = 100,
-                       knn: KnnGraph | None = None) -> RegionGrowingResult:
+                       knn: KnnGraph | None = None,
+                       compiled: bool = True) -> RegionGrowingResult:
     """Partition a coloured cloud as PCL's ``RegionGrowingRGB`` does (see module docstring).
 
     Parameters
@@ -263,6 +264,10 @@ def region_growing_rgb(points: np.ndarray, colors: np.ndarray, *,
     knn : KnnGraph, optional
         Precomputed neighbours with at least ``region_neighbours`` columns (or all n points);
         computed when omitted.
+    compiled : bool
+        Run steps 2-4 as PCL's loops compiled by numba
+        (:mod:`surfcli.rus.region_growing_jit`, the default when numba is installed) or as
+        the whole-array numpy steps below; both give the same partition.
 
     Raises
     ------
@@ -291,7 +296,40 @@ def region_growing_rgb(points: np.ndarray, colors: np.ndarray, *,
     nb_d2 = knn.sqdist[:, :k_list]
     col = colors.astype(np.int64)
 
-    segments = _grow(nb_idx[:, :min(neighbours, k_list)], col,
+    from surfcli.rus import region_growing_jit as jit
+
+    if jit.HAVE_NUMBA and compiled:
+        segments, n_seg, region, n_reg = jit.grow_and_merge(
+            nb_idx, nb_d2, col, neighbours, point_color_threshold, region_color_threshold,
+            distance_threshold_m, region_neighbours, min_cluster_size)
+    else:
+        segments, n_seg, region, n_reg = _grow_and_merge_numpy(
+            nb_idx, nb_d2, col, neighbours, point_color_threshold, region_color_threshold,
+            distance_threshold_m, region_neighbours, min_cluster_size)
+
+    # Clusters: live regions within the size bounds, numbered by their lowest point index.
+    point_region = region[segments]
+    reg_size = np.bincount(point_region, minlength=n_reg)
+    keep = reg_size >= min_cluster_size
+    if max_cluster_size is not None:
+        keep &= reg_size <= max_cluster_size
+    first = np.full(n_reg, n, np.int64)
+    np.minimum.at(first, point_region, np.arange(n))
+    kept = np.flatnonzero(keep)
+    order = kept[np.argsort(first[kept], kind="stable")]
+    cluster_of_region = np.full(n_reg, -1, np.int64)
+    cluster_of_region[order] = np.arange(len(order))
+    labels = cluster_of_region[point_region]
+    return RegionGrowingResult(labels, len(order), segments, n_seg, n_reg)
+
+
+def _grow_and_merge_numpy(nb_idx, nb_d2, col, neighbours, point_color_threshold,
+                          region_color_threshold, distance_threshold_m, region_neighbours,
+                          min_cluster_size):
+    """Steps 2-4 as whole-array numpy steps (without numba; the same partition as
+    :func:`surfcli.rus.region_growing_jit.grow_and_merge`). Returns (segments, n_segments,
+    region of each segment, n_regions after colour merging)."""
+    segments = _grow(nb_idx[:, :min(neighbours, nb_idx.shape[1])], col,
                      np.float32(point_color_threshold) ** 2)
     n_seg = int(segments.max()) + 1
     seg_size = np.bincount(segments, minlength=n_seg)
@@ -308,21 +346,7 @@ def region_growing_rgb(points: np.ndarray, colors: np.ndarray, *,
     n_reg = int(region.max()) + 1
 
     region = _merge_small(region, seg_size, src, tgt, d2, n_reg, int(min_cluster_size))
-
-    # Clusters: live regions within the size bounds, numbered by their lowest point index.
-    point_region = region[segments]
-    reg_size = np.bincount(point_region, minlength=n_reg)
-    keep = reg_size >= min_cluster_size
-    if max_cluster_size is not None:
-        keep &= reg_size <= max_cluster_size
-    first = np.full(n_reg, n, np.int64)
-    np.minimum.at(first, point_region, np.arange(n))
-    kept = np.flatnonzero(keep)
-    order = kept[np.argsort(first[kept], kind="stable")]
-    cluster_of_region = np.full(n_reg, -1, np.int64)
-    cluster_of_region[order] = np.arange(len(order))
-    labels = cluster_of_region[point_region]
-    return RegionGrowingResult(labels, len(order), segments, n_seg, n_reg)
+    return segments, n_seg, region, n_reg
 
 
 # ---------------------------------------------------------------------------------------------

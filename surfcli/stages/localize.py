@@ -38,6 +38,9 @@ class Config:
     """Spacing of the poses of localize/sweep.json along the path, m."""
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
     """Clustering and subject selection (Eq. 1)."""
+    figure: bool = True
+    """Draw localize/localize.png (matplotlib, several seconds). Without it ``report``
+    draws the same figure from clusters.ply and localize.json."""
 
 
 def run(run, config: Config) -> StageResult:
@@ -46,7 +49,6 @@ def run(run, config: Config) -> StageResult:
 
     from surfcli import console
     from surfcli.errors import InputError
-    from surfcli.report.localize_figure import draw_localize_figure
     from surfcli.runs import layout
     from surfcli.runs.clouds import read_cloud, write_cloud
     from surfcli.runs.jsonio import write_json
@@ -88,8 +90,13 @@ def run(run, config: Config) -> StageResult:
         files = [write_cloud(run.path(layout.LOCALIZE_CLUSTERS), result.cloud()),
                  write_cloud(run.path(layout.LOCALIZE_SUBJECT), result.subject),
                  write_json(run.path(layout.LOCALIZE_JSON), "localize", 1, body),
-                 draw_localize_figure(result, run.path(layout.LOCALIZE_FIGURE)),
                  run.write_config("localize", cfg.to_dict())]
+        if config.figure:
+            from surfcli.report.localize_figure import draw_localize_figure
+
+            files.insert(3, draw_localize_figure(result, run.path(layout.LOCALIZE_FIGURE)))
+        else:
+            run.path(layout.LOCALIZE_FIGURE).unlink(missing_ok=True)  # not a stale one
         if result.frame == "base":
             files.append(_write_sweep(run.path(layout.LOCALIZE_TRAJECTORY), result,
                                       base_T_scene if base_T_scene is not None else np.eye(4),

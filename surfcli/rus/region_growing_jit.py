@@ -1,0 +1,462 @@
+"""Compiled loops of PCL's ``RegionGrowingRGB`` (steps 2-4 of :mod:`surfcli.rus.region_growing`).
+
+PCL's growing, segment-neighbour search and merging are sequential loops (a FIFO queue per
+seed, per-segment neighbour lists, a merge loop that re-sorts lists with ``std::sort``).
+:mod:`surfcli.rus.region_growing` reproduces them with whole-array numpy steps (strongly
+connected components, pointer jumping, a Python loop over small regions); here the same
+loops run compiled, in the order PCL runs them (:mod:`surfcli.rus.region_growing_reference`
+is the line-by-line Python transcription they follow), so the partition is the same by
+construction and the cost is PCL's O(n k) in machine code: on the real captures a few
+hundredths of a second where the numpy steps take a second or more (docs/benchmarks.md,
+localize). ``std::sort``'s tie order is libstdc++'s introsort, replayed element for element
+(:func:`_std_sort`; :mod:`surfcli.rus.stdsort` states why it matters).
+
+``HAVE_NUMBA`` False (numba not installed): :mod:`surfcli.rus.region_growing` runs its numpy
+steps, which give the same partition.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # pragma: no cover - exercised through HAVE_NUMBA
+    from numba import njit
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    HAVE_NUMBA = False
+
+    def njit(*args, **kwargs):  # type: ignore[no-redef]
+        def wrap(fn):
+            return fn
+        return wrap if not args or not callable(args[0]) else args[0]
+
+
+_JIT = dict(cache=True, nogil=True)
+_FLT_MAX = np.float64(np.finfo(np.float32).max)
+_THRESHOLD = 16  # libstdc++ _S_threshold
+
+
+def grow_and_merge(nb_idx: np.ndarray, nb_d2: np.ndarray, colors: np.ndarray, neighbours: int,
+                   point_color_threshold: float, region_color_threshold: float,
+                   distance_threshold_m: float, region_neighbours: int, min_cluster_size: int):
+    """PCL's steps 2-4 on the kNN lists. Returns (segments (n,) int64 numbered by seed,
+    n_segments, region (n_segments,) int64 after the small-region merging, n_regions after
+    colour merging)."""
+    nb_idx = np.ascontiguousarray(nb_idx, dtype=np.int64)
+    nb_d2 = np.ascontiguousarray(nb_d2, dtype=np.float32)
+    col = np.ascontiguousarray(colors, dtype=np.int64)
+    # the thresholds as PCL squares them: in float32
+    p2p = float(np.float32(point_color_threshold) ** 2)
+    r2r = float(np.float32(region_color_threshold) ** 2)
+    d2t = float(np.float32(distance_threshold_m) ** 2)
+    seg, n_seg = _grow(nb_idx, col, min(int(neighbours), nb_idx.shape[1]), p2p)
+    ptr, s_tgt, s_d = _segment_neighbours(nb_idx, nb_d2, seg, n_seg, int(region_neighbours))
+    region, n_reg = _merge(seg, n_seg, col, ptr, s_tgt, s_d, r2r, d2t, int(min_cluster_size))
+    return seg, n_seg, region, n_reg
+
+
+@njit(**_JIT)
+def _grow(nb, col, k, p2p):
+    """``applySmoothRegionGrowingAlgorithm`` / ``growRegion`` without the normal tests:
+    seeds in index order, breadth first over the first ``k`` neighbours whose colour is
+    within the point threshold of the current point's."""
+    n = nb.shape[0]
+    seg = np.full(n, -1, np.int64)
+    queue = np.empty(n, np.int64)
+    n_seg = 0
+    for seed in range(n):
+        if seg[seed] != -1:
+            continue
+        seg[seed] = n_seg
+        head, tail = 0, 1
+        queue[0] = seed
+        while head < tail:
+            cur = queue[head]
+            head += 1
+            for j in range(k):
+                idx = nb[cur, j]
+                if seg[idx] != -1:
+                    continue
+                d0 = col[cur, 0] - col[idx, 0]
+                d1 = col[cur, 1] - col[idx, 1]
+                d2 = col[cur, 2] - col[idx, 2]
+                if float(d0 * d0 + d1 * d1 + d2 * d2) > p2p:  # validatePoint
+                    continue
+                seg[idx] = n_seg
+                queue[tail] = idx
+                tail += 1
+        n_seg += 1
+    return seg, n_seg
+
+
+@njit(**_JIT)
+def _members(seg, n_seg):
+    """(start (n_seg + 1,), points ordered by segment, ascending within each)."""
+    n = len(seg)
+    start = np.zeros(n_seg + 1, np.int64)
+    for i in range(n):
+        start[seg[i] + 1] += 1
+    for s in range(n_seg):
+        start[s + 1] += start[s]
+    fill = start[:-1].copy()
+    pts = np.empty(n, np.int64)
+    for i in range(n):
+        pts[fill[seg[i]]] = i
+        fill[seg[i]] += 1
+    return start, pts
+
+
+@njit(**_JIT)
+def _segment_neighbours(nb, d2, seg, n_seg, max_nbrs):
+    """``findSegmentNeighbours`` / ``findRegionsKNN``: per segment, the segments met in its
+    points' kNN lists with the smallest point distance, the ``max_nbrs`` nearest by
+    (distance, index) kept, listed from the largest down as PCL's priority queue pops them.
+    CSR arrays (ptr, target, distance)."""
+    n, k = nb.shape
+    start, pts = _members(seg, n_seg)
+    best = np.full(n_seg, np.inf, np.float32)
+    best_bits = best.view(np.int32)
+    touched = np.empty(n_seg, np.int64)
+    cap = 0
+    for s in range(n_seg):
+        cap += min((start[s + 1] - start[s]) * k, max_nbrs)
+    ptr = np.zeros(n_seg + 1, np.int64)
+    out_t = np.empty(cap, np.int64)
+    out_d = np.empty(cap, np.float32)
+    pos = 0
+    for s in range(n_seg):
+        m = 0
+        for a in range(start[s], start[s + 1]):
+            p = pts[a]
+            for j in range(k):
+                t = seg[nb[p, j]]
+                if t == s:
+                    continue
+                d = d2[p, j]
+                if best[t] == np.inf:
+                    touched[m] = t
+                    m += 1
+                    best[t] = d
+                elif d < best[t]:
+                    best[t] = d
+        # the max_nbrs smallest (d, t); non-negative float32 order is its bit pattern's
+        keys = np.empty(m, np.int64)
+        for i in range(m):
+            t = touched[i]
+            keys[i] = (np.int64(best_bits[t]) << 32) | t
+        keys.sort()
+        keep = min(m, max_nbrs)
+        for i in range(keep):
+            kk = keys[keep - 1 - i]
+            t = kk & 0xFFFFFFFF
+            out_t[pos + i] = t
+            out_d[pos + i] = best[t]
+        pos += keep
+        ptr[s + 1] = pos
+        for i in range(m):
+            best[touched[i]] = np.inf
+    return ptr, out_t[:pos], out_d[:pos]
+
+
+@njit(**_JIT)
+def _merge(seg, n_seg, col, ptr, s_tgt, s_d, r2r, d2t, min_size):
+    """``applyRegionMergingAlgorithm``: colour merging of neighbouring segments, then small
+    regions into the region of their nearest segment, in region order."""
+    n = len(seg)
+    size = np.zeros(n_seg, np.int64)
+    sums = np.zeros((n_seg, 3), np.int64)
+    for i in range(n):
+        s = seg[i]
+        size[s] += 1
+        for c in range(3):
+            sums[s, c] += col[i, c]
+    # mean colours as PCL computes them: float division, truncated to unsigned
+    mean = np.empty((n_seg, 3), np.int64)
+    for s in range(n_seg):
+        for c in range(3):
+            mean[s, c] = np.int64(np.float32(sums[s, c]) / np.float32(size[s]))
+    lab = np.full(n_seg, -1, np.int64)
+    pts_in_reg = np.zeros(n_seg, np.int64)
+    n_reg = 0
+    for i in range(n_seg):
+        if lab[i] == -1:
+            lab[i] = n_reg
+            pts_in_reg[n_reg] = size[i]
+            n_reg += 1
+        cur = lab[i]
+        for e in range(ptr[i], ptr[i + 1]):
+            if s_d[e] > d2t:
+                continue
+            j = s_tgt[e]
+            if lab[j] != -1:
+                continue
+            c0 = mean[i, 0] - mean[j, 0]
+            c1 = mean[i, 1] - mean[j, 1]
+            c2 = mean[i, 2] - mean[j, 2]
+            if float(c0 * c0 + c1 * c1 + c2 * c2) < r2r:
+                lab[j] = cur
+                pts_in_reg[cur] += size[j]
+    n_colour = n_reg
+    # Segments per region, ascending (PCL's final_segments), as linked lists so that a
+    # merge appends in O(1) and keeps the order.
+    head = np.full(n_reg, -1, np.int64)
+    tail = np.full(n_reg, -1, np.int64)
+    nxt = np.full(n_seg, -1, np.int64)
+    for s in range(n_seg):
+        r = lab[s]
+        if head[r] == -1:
+            head[r] = s
+        else:
+            nxt[tail[r]] = s
+        tail[r] = s
+    # Region neighbour lists: only those of regions below the minimum are ever read (a
+    # region's list is read when the loop reaches it as a small region, and sizes only
+    # grow), so only those are built. Lists live in one growing buffer; lst_off/lst_len
+    # say where each region's current list is.
+    lst_off = np.full(n_reg, -1, np.int64)
+    lst_len = np.zeros(n_reg, np.int64)
+    cap = 1024
+    for r in range(n_reg):
+        if pts_in_reg[r] < min_size:
+            s = head[r]
+            while s != -1:
+                cap += ptr[s + 1] - ptr[s]
+                s = nxt[s]
+    buf_d = np.empty(cap, np.float64)
+    buf_t = np.empty(cap, np.int64)
+    used = 0
+    for r in range(n_reg):
+        if pts_in_reg[r] >= min_size:
+            continue
+        lst_off[r] = used
+        s = head[r]
+        while s != -1:
+            for e in range(ptr[s], ptr[s + 1]):
+                t = s_tgt[e]
+                if lab[t] != r:
+                    buf_d[used] = s_d[e]
+                    buf_t[used] = t
+                    used += 1
+            s = nxt[s]
+        lst_len[r] = used - lst_off[r]
+        _std_sort(buf_d, buf_t, lst_off[r], used)
+    for r in range(n_reg):
+        if pts_in_reg[r] >= min_size:
+            continue
+        o, m = lst_off[r], lst_len[r]
+        if m == 0 or buf_d[o] == _FLT_MAX:
+            continue
+        dest = lab[buf_t[o]]
+        s = head[r]
+        while s != -1:
+            lab[s] = dest
+            s = nxt[s]
+        nxt[tail[dest]] = head[r]
+        tail[dest] = tail[r]
+        head[r] = -1
+        pts_in_reg[dest] += pts_in_reg[r]
+        pts_in_reg[r] = 0
+        if dest < r or pts_in_reg[dest] >= min_size:
+            continue  # dest's list is never read again
+        # dest's list, as PCL rebuilds it: entries now inside dest become (FLT_MAX, 0),
+        # then r's entries that point outside dest, then std::sort
+        od, md = lst_off[dest], lst_len[dest]
+        need = used + md + m
+        if need > len(buf_d):
+            new_cap = max(2 * len(buf_d), need)
+            bd = np.empty(new_cap, np.float64)
+            bt = np.empty(new_cap, np.int64)
+            bd[:used] = buf_d[:used]
+            bt[:used] = buf_t[:used]
+            buf_d, buf_t = bd, bt
+        start = used
+        for e in range(od, od + md):
+            t = buf_t[e]
+            if lab[t] == dest:
+                buf_d[used] = _FLT_MAX
+                buf_t[used] = 0
+            else:
+                buf_d[used] = buf_d[e]
+                buf_t[used] = t
+            used += 1
+        for e in range(o, o + m):
+            t = buf_t[e]
+            if lab[t] != dest:
+                buf_d[used] = buf_d[e]
+                buf_t[used] = t
+                used += 1
+        lst_off[dest] = start
+        lst_len[dest] = used - start
+        _std_sort(buf_d, buf_t, start, used)
+    return lab, n_colour
+
+
+# ---------------------------------------------------------------------------------------------
+# libstdc++'s std::sort (bits/stl_algo.h, GCC 12) on (key, payload) pairs compared by key
+
+
+@njit(**_JIT)
+def _std_sort(key, val, first, last):
+    if last - first < 2:
+        return
+    n = last - first
+    depth = 2 * _lg(n)
+    _introsort_loop(key, val, first, last, depth)
+    _final_insertion_sort(key, val, first, last)
+
+
+@njit(**_JIT)
+def _lg(n):
+    """floor(log2(n)) of a positive integer (libstdc++'s std::__lg)."""
+    r = 0
+    while n > 1:
+        n >>= 1
+        r += 1
+    return r
+
+
+@njit(**_JIT)
+def _swap(key, val, i, j):
+    tk = key[i]
+    key[i] = key[j]
+    key[j] = tk
+    tv = val[i]
+    val[i] = val[j]
+    val[j] = tv
+
+
+@njit(**_JIT)
+def _introsort_loop(key, val, first, last, depth):
+    # recursion on the right part, loop on the left, as libstdc++ does
+    while last - first > _THRESHOLD:
+        if depth == 0:
+            _heap_sort(key, val, first, last)
+            return
+        depth -= 1
+        cut = _partition_pivot(key, val, first, last)
+        _introsort_loop(key, val, cut, last, depth)
+        last = cut
+
+
+@njit(**_JIT)
+def _partition_pivot(key, val, first, last):
+    mid = first + (last - first) // 2
+    a, b, c = first + 1, mid, last - 1
+    ka, kb, kc = key[a], key[b], key[c]
+    if ka < kb:
+        if kb < kc:
+            m = b
+        elif ka < kc:
+            m = c
+        else:
+            m = a
+    elif ka < kc:
+        m = a
+    elif kb < kc:
+        m = c
+    else:
+        m = b
+    _swap(key, val, first, m)
+    pivot = key[first]
+    lo, hi = first + 1, last
+    while True:
+        while key[lo] < pivot:
+            lo += 1
+        hi -= 1
+        while pivot < key[hi]:
+            hi -= 1
+        if not lo < hi:
+            return lo
+        _swap(key, val, lo, hi)
+        lo += 1
+
+
+@njit(**_JIT)
+def _adjust_heap(key, val, first, hole, n, vk, vv):
+    top = hole
+    child = hole
+    while child < (n - 1) // 2:
+        child = 2 * (child + 1)
+        if key[first + child] < key[first + child - 1]:
+            child -= 1
+        key[first + hole] = key[first + child]
+        val[first + hole] = val[first + child]
+        hole = child
+    if n % 2 == 0 and child == (n - 2) // 2:
+        child = 2 * (child + 1)
+        key[first + hole] = key[first + child - 1]
+        val[first + hole] = val[first + child - 1]
+        hole = child - 1
+    parent = (hole - 1) // 2
+    while hole > top and key[first + parent] < vk:
+        key[first + hole] = key[first + parent]
+        val[first + hole] = val[first + parent]
+        hole = parent
+        parent = (hole - 1) // 2
+    key[first + hole] = vk
+    val[first + hole] = vv
+
+
+@njit(**_JIT)
+def _heap_sort(key, val, first, last):
+    n = last - first
+    if n < 2:
+        return
+    parent = (n - 2) // 2
+    while True:
+        _adjust_heap(key, val, first, parent, n, key[first + parent], val[first + parent])
+        if parent == 0:
+            break
+        parent -= 1
+    end = last
+    while end - first > 1:
+        end -= 1
+        vk, vv = key[end], val[end]
+        key[end] = key[first]
+        val[end] = val[first]
+        _adjust_heap(key, val, first, 0, end - first, vk, vv)
+
+
+@njit(**_JIT)
+def _linear_insert(key, val, i):
+    vk, vv = key[i], val[i]
+    j = i - 1
+    while vk < key[j]:
+        key[j + 1] = key[j]
+        val[j + 1] = val[j]
+        j -= 1
+    key[j + 1] = vk
+    val[j + 1] = vv
+
+
+@njit(**_JIT)
+def _insertion_sort(key, val, first, last):
+    for i in range(first + 1, last):
+        if key[i] < key[first]:
+            vk, vv = key[i], val[i]
+            for j in range(i, first, -1):
+                key[j] = key[j - 1]
+                val[j] = val[j - 1]
+            key[first] = vk
+            val[first] = vv
+        else:
+            _linear_insert(key, val, i)
+
+
+@njit(**_JIT)
+def _final_insertion_sort(key, val, first, last):
+    if last - first > _THRESHOLD:
+        _insertion_sort(key, val, first, first + _THRESHOLD)
+        for i in range(first + _THRESHOLD, last):
+            _linear_insert(key, val, i)
+    else:
+        _insertion_sort(key, val, first, last)
+
+
+def std_sort_order_jit(keys) -> np.ndarray:
+    """:func:`surfcli.rus.stdsort.std_sort_order` by the compiled sort (for the tests)."""
+    k = np.array(keys, dtype=np.float64)
+    perm = np.arange(len(k), dtype=np.int64)
+    _std_sort(k, perm, 0, len(k))
+    return perm

@@ -1,12 +1,13 @@
 """``localize``: colour-based region growing on the real PCL captures against PCL 1.13.
 
 On the two real captures of ``../shared/data/pcl`` after the 5 mm voxel grid (32,921 and
-66,280 points), PCL 1.13's C++ ``RegionGrowingRGB`` (distance 0.05, point colour 10, region
-colour 10, minimum cluster 50) takes 2.94 s and 1.02 s on this kind of machine and finds
-100 and 25 clusters (``../shared/data/pcl/README.md``). We time the same work: the kNN search
-(PCL's ``findPointNeighbours`` is part of ``extract``) plus the region growing, and compare
-the partition with the literal transcription of PCL's loops
-(``surfcli.rus.region_growing_reference``) by the adjusted Rand index on the full clouds.
+66,280 points) we time the kNN search (PCL's ``findPointNeighbours`` is part of
+``extract``) plus the region growing, and compare the partition with the literal
+transcription of PCL's loops (``surfcli.rus.region_growing_reference``) by the adjusted
+Rand index on the full clouds. PCL's own times in ``../shared/data/pcl/README.md`` (2.94 s
+and 1.02 s, measured elsewhere on another day) are quoted as context only: the comparison
+with PCL, both sides run in the same benchmark and interleaved, is
+``bench/bench_pcl_side_by_side.py``.
 """
 
 from __future__ import annotations
@@ -64,11 +65,11 @@ def run() -> list[dict]:
                      len(v.points), "unit": "points", "target": f"{n_expected} (PCL)",
                      "note": "PCL VoxelGrid semantics (float32 binning, x-fastest order)"})
         rows.append({"name": f"{short}: region growing time (kNN + growing + merging)",
-                     "value": secs, "unit": "s", "target": f"< {pcl_s} s (PCL 1.13 C++)",
-                     "reference": pcl_s, "ratio": secs / pcl_s,
-                     "note": f"median of 5; kNN {t_knn:.3f} s + growing {t_rg:.3f} s; "
-                             f"{secs / pcl_s:.2f}x PCL's time; load average {load:.1f} "
-                             f"on {os.cpu_count()} cores"})
+                     "value": secs, "unit": "s", "target": "",
+                     "note": f"median of 5; kNN {t_knn:.3f} s + growing {t_rg:.3f} s; load "
+                             f"average {load:.1f} on {os.cpu_count()} cores; context only: "
+                             f"PCL's README quotes {pcl_s} s from another run (the measured "
+                             "comparison is the pcl_side_by_side section)"})
         rows.append({"name": f"{short}: clusters", "value": int(res.n_clusters), "unit": "",
                      "target": f"{pcl_clusters} (PCL)",
                      "note": f"{res.n_segments} segments after growing, {res.n_regions} "

@@ -32,4 +32,23 @@ fi
 .venv/bin/python -m pip install -q -e ".[test]"
 .venv/bin/python -c "import open3d, surfcli" || {
   echo "setup: open3d does not import; see the message above" >&2; exit 1; }
+# Optional, for `make bench` only (no test needs it): PCL 1.13 and cmake, so that
+# bench/bench_pcl_side_by_side.py can build PCL's RegionGrowingRGB reference programs and
+# time them beside surfcli; without them those rows are skipped with a message. A few
+# minutes of apt; asked for with SURFCLI_BENCH_PCL=1.
+if [ "${SURFCLI_BENCH_PCL:-0}" = 1 ] && ! dpkg -s libpcl-dev >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "setup: installing the optional benchmark packages libpcl-dev cmake" >&2
+    (apt-get update -qq || true) && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libpcl-dev cmake >/dev/null
+  else
+    echo "setup: SURFCLI_BENCH_PCL=1 needs root and apt-get (libpcl-dev cmake); skipped" >&2
+  fi
+fi
+# numba compiles the localize and sensor loops on first use and caches the machine code
+# beside the modules: compile once here rather than in the first command.
+.venv/bin/python -c "from surfcli.rus.region_growing import knn_graph, region_growing_rgb
+import numpy as np
+p = np.random.default_rng(0).random((300, 3)); c = (p * 255).astype(np.uint8)
+region_growing_rgb(p, c, knn=knn_graph(p, 100, exact_cuts=(30,)), min_cluster_size=5)" \
+  || echo "setup: numba warm-up failed (the first localize compiles instead)" >&2
 echo "setup: ready (.venv/bin/surfcli)" >&2

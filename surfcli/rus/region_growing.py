@@ -51,8 +51,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from surfcli.rus.stdsort import std_sort_order
 
@@ -107,7 +105,12 @@ def knn_graph(points: np.ndarray, k: int, backend: str = "open3d",
     margin = 16
     kk = min(n, k + margin)
     idx = _knn_search(p32, kk, backend)
-    idx, d2 = _rank_by_flann_distance(p32, idx)
+    from surfcli.rus import region_growing_jit as jit
+
+    if jit.HAVE_NUMBA:
+        idx, d2 = jit.rank_by_flann_distance(p32, idx)
+    else:
+        idx, d2 = _rank_by_flann_distance(p32, idx)
     # A plateau of equal distances may reach beyond the margin: search those rows wider.
     while kk < n:
         wide = np.flatnonzero(d2[:, kk - 1] <= d2[:, k - 1])
@@ -355,6 +358,9 @@ def _grow_and_merge_numpy(nb_idx, nb_d2, col, neighbours, point_color_threshold,
 
 def _grow(nb: np.ndarray, col: np.ndarray, thr2: np.float32) -> np.ndarray:
     """Segments of PCL's sequential growth (module docstring, step 2), numbered by seed."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
     n, k = nb.shape
     c32 = col.astype(np.int32)
     dist2 = np.zeros(nb.shape, np.int32)
@@ -386,6 +392,8 @@ def _grow(nb: np.ndarray, col: np.ndarray, thr2: np.float32) -> np.ndarray:
 def _grow_sequential(rows, cols, strong, n_strong, hard, unit, next_id):
     """Exact sequential growth on the condensation graph of the strongly connected
     components of the points in ``hard`` (weak components with more than one SCC)."""
+    from scipy.sparse import csr_matrix
+
     n = len(strong)
     # Condensation edges among SCCs of hard points.
     e = hard[rows] & (strong[rows] != strong[cols])

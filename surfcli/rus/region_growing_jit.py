@@ -20,11 +20,12 @@ from __future__ import annotations
 import numpy as np
 
 try:  # pragma: no cover - exercised through HAVE_NUMBA
-    from numba import njit
+    from numba import njit, prange
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
+    prange = range
 
     def njit(*args, **kwargs):  # type: ignore[no-redef]
         def wrap(fn):
@@ -328,15 +329,25 @@ def _swap(key, val, i, j):
 
 @njit(**_JIT)
 def _introsort_loop(key, val, first, last, depth):
-    # recursion on the right part, loop on the left, as libstdc++ does
-    while last - first > _THRESHOLD:
-        if depth == 0:
-            _heap_sort(key, val, first, last)
-            return
-        depth -= 1
-        cut = _partition_pivot(key, val, first, last)
-        _introsort_loop(key, val, cut, last, depth)
-        last = cut
+    # libstdc++ recurses on the right part and loops on the left; the parts are disjoint,
+    # so an explicit stack of right parts gives the same moves (and numba's cache does not
+    # keep self-recursive functions)
+    stack = np.empty((128, 3), np.int64)
+    top = 0
+    stack[0, 0], stack[0, 1], stack[0, 2] = first, last, depth
+    top = 1
+    while top > 0:
+        top -= 1
+        first, last, depth = stack[top, 0], stack[top, 1], stack[top, 2]
+        while last - first > _THRESHOLD:
+            if depth == 0:
+                _heap_sort(key, val, first, last)
+                break
+            depth -= 1
+            cut = _partition_pivot(key, val, first, last)
+            stack[top, 0], stack[top, 1], stack[top, 2] = cut, last, depth
+            top += 1
+            last = cut
 
 
 @njit(**_JIT)
@@ -460,3 +471,35 @@ def std_sort_order_jit(keys) -> np.ndarray:
     perm = np.arange(len(k), dtype=np.int64)
     _std_sort(k, perm, 0, len(k))
     return perm
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def rank_by_flann_distance(p32, idx):
+    """Rows of ``idx`` (m, k) re-sorted stably by FLANN's float32 squared distance
+    ``((0 + dx²) + dy²) + dz²`` from point ``q`` = row number; (index, distance). The
+    compiled form of ``region_growing._rank_by_flann_distance`` (the same result)."""
+    m, k = idx.shape
+    out_i = np.empty((m, k), idx.dtype)
+    out_d = np.empty((m, k), np.float32)
+    for r in prange(m):
+        _rank_row(p32, idx, r, out_i, out_d)
+    return out_i, out_d
+
+
+@njit(**_JIT)
+def _rank_row(p32, idx, r, out_i, out_d):
+    k = idx.shape[1]
+    d = np.empty(k, np.float32)
+    for c in range(k):
+        j = idx[r, c]
+        e = p32[r, 0] - p32[j, 0]
+        s = e * e
+        e = p32[r, 1] - p32[j, 1]
+        s += e * e
+        e = p32[r, 2] - p32[j, 2]
+        s += e * e
+        d[c] = s
+    o = np.argsort(d, kind="mergesort")
+    for c in range(k):
+        out_i[r, c] = idx[r, o[c]]
+        out_d[r, c] = d[o[c]]

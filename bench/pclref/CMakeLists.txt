@@ -1,0 +1,7 @@
+cmake_minimum_required(VERSION 3.16)
+project(pclref_bench)
+find_package(PCL 1.12 REQUIRED COMPONENTS common io filters search segmentation)
+add_executable(rg_rgb_timed rg_rgb_timed.cpp)
+target_link_libraries(rg_rgb_timed ${PCL_LIBRARIES})
+target_include_directories(rg_rgb_timed PRIVATE ${PCL_INCLUDE_DIRS})
+target_compile_options(rg_rgb_timed PRIVATE -O2)

@@ -20,12 +20,11 @@ from __future__ import annotations
 import numpy as np
 
 try:  # pragma: no cover - exercised through HAVE_NUMBA
-    from numba import njit, prange
+    from numba import njit
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
-    prange = range
 
     def njit(*args, **kwargs):  # type: ignore[no-redef]
         def wrap(fn):
@@ -473,7 +472,7 @@ def std_sort_order_jit(keys) -> np.ndarray:
     return perm
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(**_JIT)
 def rank_by_flann_distance(p32, idx):
     """Rows of ``idx`` (m, k) re-sorted stably by FLANN's float32 squared distance
     ``((0 + dx²) + dy²) + dz²`` from point ``q`` = row number; (index, distance). The
@@ -481,7 +480,9 @@ def rank_by_flann_distance(p32, idx):
     m, k = idx.shape
     out_i = np.empty((m, k), idx.dtype)
     out_d = np.empty((m, k), np.float32)
-    for r in prange(m):
+    # one thread: numba's parallel layer would warn on stderr where its TBB is too old,
+    # and the rows cost a few microseconds each
+    for r in range(m):
         _rank_row(p32, idx, r, out_i, out_d)
     return out_i, out_d
 

@@ -6,9 +6,11 @@ seed, per-segment neighbour lists, a merge loop that re-sorts lists with ``std::
 connected components, pointer jumping, a Python loop over small regions); here the same
 loops run compiled, in the order PCL runs them (:mod:`surfcli.rus.region_growing_reference`
 is the line-by-line Python transcription they follow), so the partition is the same by
-construction and the cost is PCL's O(n k) in machine code: on the real captures a few
-hundredths of a second where the numpy steps take a second or more (docs/benchmarks.md,
-localize). ``std::sort``'s tie order is libstdc++'s introsort, replayed element for element
+construction and the cost is PCL's O(n k) in machine code: on the real captures about a
+tenth of a second of CPU where the numpy steps take one to three seconds (measured on the
+shared machine, docs/benchmarks.md, pcl_side_by_side). numba compiles these functions on
+first use (tens of seconds) and caches the machine code beside the module;
+scripts/setup.sh compiles them once. ``std::sort``'s tie order is libstdc++'s introsort, replayed element for element
 (:func:`_std_sort`; :mod:`surfcli.rus.stdsort` states why it matters).
 
 ``HAVE_NUMBA`` False (numba not installed): :mod:`surfcli.rus.region_growing` runs its numpy
@@ -331,8 +333,7 @@ def _introsort_loop(key, val, first, last, depth):
     # libstdc++ recurses on the right part and loops on the left; the parts are disjoint,
     # so an explicit stack of right parts gives the same moves (and numba's cache does not
     # keep self-recursive functions)
-    stack = np.empty((128, 3), np.int64)
-    top = 0
+    stack = np.empty((128, 3), np.int64)  # at most 2 log2(n) parts wait at once
     stack[0, 0], stack[0, 1], stack[0, 2] = first, last, depth
     top = 1
     while top > 0:

@@ -51,8 +51,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from surfcli.rus.stdsort import std_sort_order
 
@@ -107,7 +105,12 @@ def knn_graph(points: np.ndarray, k: int, backend: str = "open3d",
     margin = 16
     kk = min(n, k + margin)
     idx = _knn_search(p32, kk, backend)
-    idx, d2 = _rank_by_flann_distance(p32, idx)
+    from surfcli.rus import region_growing_jit as jit
+
+    if jit.HAVE_NUMBA:
+        idx, d2 = jit.rank_by_flann_distance(p32, idx)
+    else:
+        idx, d2 = _rank_by_flann_distance(p32, idx)
     # A plateau of equal distances may reach beyond the margin: search those rows wider.
     while kk < n:
         wide = np.flatnonzero(d2[:, kk - 1] <= d2[:, k - 1])
@@ -236,7 +239,8 @@ def region_growing_rgb(points: np.ndarray, colors: np.ndarray, *,
                        max_cluster_size: int | None = None,
                        neighbours: int = 30,
                        region_neighbours: int = 100,
-                       knn: KnnGraph | None = None) -> RegionGrowingResult:
+                       knn: KnnGraph | None = None,
+                       compiled: bool = True) -> RegionGrowingResult:
     """Partition a coloured cloud as PCL's ``RegionGrowingRGB`` does (see module docstring).
 
     Parameters
@@ -263,6 +267,10 @@ def region_growing_rgb(points: np.ndarray, colors: np.ndarray, *,
     knn : KnnGraph, optional
         Precomputed neighbours with at least ``region_neighbours`` columns (or all n points);
         computed when omitted.
+    compiled : bool
+        Run steps 2-4 as PCL's loops compiled by numba
+        (:mod:`surfcli.rus.region_growing_jit`, the default when numba is installed) or as
+        the whole-array numpy steps below; both give the same partition.
 
     Raises
     ------
@@ -291,23 +299,16 @@ def region_growing_rgb(points: np.ndarray, colors: np.ndarray, *,
     nb_d2 = knn.sqdist[:, :k_list]
     col = colors.astype(np.int64)
 
-    segments = _grow(nb_idx[:, :min(neighbours, k_list)], col,
-                     np.float32(point_color_threshold) ** 2)
-    n_seg = int(segments.max()) + 1
-    seg_size = np.bincount(segments, minlength=n_seg)
+    from surfcli.rus import region_growing_jit as jit
 
-    src, tgt, d2 = _segment_neighbours(segments, n_seg, nb_idx, nb_d2, region_neighbours)
-
-    # Step 3: mean colours as PCL computes them: float division, truncated to unsigned.
-    sums = np.column_stack([np.bincount(segments, col[:, c], minlength=n_seg)
-                            for c in range(3)]).astype(np.float32)
-    seg_color = np.floor(sums / seg_size[:, None].astype(np.float32)).astype(np.int64)
-    region = _merge_by_colour(src, tgt, d2, seg_color, n_seg,
-                              np.float32(distance_threshold_m) ** 2,
-                              np.float32(region_color_threshold) ** 2)
-    n_reg = int(region.max()) + 1
-
-    region = _merge_small(region, seg_size, src, tgt, d2, n_reg, int(min_cluster_size))
+    if jit.HAVE_NUMBA and compiled:
+        segments, n_seg, region, n_reg = jit.grow_and_merge(
+            nb_idx, nb_d2, col, neighbours, point_color_threshold, region_color_threshold,
+            distance_threshold_m, region_neighbours, min_cluster_size)
+    else:
+        segments, n_seg, region, n_reg = _grow_and_merge_numpy(
+            nb_idx, nb_d2, col, neighbours, point_color_threshold, region_color_threshold,
+            distance_threshold_m, region_neighbours, min_cluster_size)
 
     # Clusters: live regions within the size bounds, numbered by their lowest point index.
     point_region = region[segments]
@@ -325,12 +326,41 @@ def region_growing_rgb(points: np.ndarray, colors: np.ndarray, *,
     return RegionGrowingResult(labels, len(order), segments, n_seg, n_reg)
 
 
+def _grow_and_merge_numpy(nb_idx, nb_d2, col, neighbours, point_color_threshold,
+                          region_color_threshold, distance_threshold_m, region_neighbours,
+                          min_cluster_size):
+    """Steps 2-4 as whole-array numpy steps (without numba; the same partition as
+    :func:`surfcli.rus.region_growing_jit.grow_and_merge`). Returns (segments, n_segments,
+    region of each segment, n_regions after colour merging)."""
+    segments = _grow(nb_idx[:, :min(neighbours, nb_idx.shape[1])], col,
+                     np.float32(point_color_threshold) ** 2)
+    n_seg = int(segments.max()) + 1
+    seg_size = np.bincount(segments, minlength=n_seg)
+
+    src, tgt, d2 = _segment_neighbours(segments, n_seg, nb_idx, nb_d2, region_neighbours)
+
+    # Step 3: mean colours as PCL computes them: float division, truncated to unsigned.
+    sums = np.column_stack([np.bincount(segments, col[:, c], minlength=n_seg)
+                            for c in range(3)]).astype(np.float32)
+    seg_color = np.floor(sums / seg_size[:, None].astype(np.float32)).astype(np.int64)
+    region = _merge_by_colour(src, tgt, d2, seg_color, n_seg,
+                              np.float32(distance_threshold_m) ** 2,
+                              np.float32(region_color_threshold) ** 2)
+    n_reg = int(region.max()) + 1
+
+    region = _merge_small(region, seg_size, src, tgt, d2, n_reg, int(min_cluster_size))
+    return segments, n_seg, region, n_reg
+
+
 # ---------------------------------------------------------------------------------------------
 # Step 2: growing
 
 
 def _grow(nb: np.ndarray, col: np.ndarray, thr2: np.float32) -> np.ndarray:
     """Segments of PCL's sequential growth (module docstring, step 2), numbered by seed."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
     n, k = nb.shape
     c32 = col.astype(np.int32)
     dist2 = np.zeros(nb.shape, np.int32)
@@ -362,6 +392,8 @@ def _grow(nb: np.ndarray, col: np.ndarray, thr2: np.float32) -> np.ndarray:
 def _grow_sequential(rows, cols, strong, n_strong, hard, unit, next_id):
     """Exact sequential growth on the condensation graph of the strongly connected
     components of the points in ``hard`` (weak components with more than one SCC)."""
+    from scipy.sparse import csr_matrix
+
     n = len(strong)
     # Condensation edges among SCCs of hard points.
     e = hard[rows] & (strong[rows] != strong[cols])

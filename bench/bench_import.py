@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import os
 import shutil
+import statistics
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
-from _timing import median_seconds
 
 FRAMES = 90
 
@@ -71,6 +72,13 @@ def _bare(path: Path) -> int:
     return n
 
 
+def _timed(fn) -> tuple[float, float]:
+    """Wall and CPU seconds of ``fn()`` (CPU: the process's, every thread's)."""
+    w, c = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - w, time.process_time() - c
+
+
 def run() -> list[dict]:
     from surfcli.runs.rundir import RunDir
     from surfcli.stages.import_ import Config, run as import_run
@@ -78,6 +86,7 @@ def run() -> list[dict]:
     os.environ.setdefault("SURFCLI_QUIET", "1")
     affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     d = Path(tempfile.mkdtemp(prefix="bench-import-"))
+    load = os.getloadavg()[0]
     try:
         bag = d / "rec.bag"
         _write_bag(bag, _sim_frame())
@@ -86,26 +95,45 @@ def run() -> list[dict]:
         assert _bare(bag) == 3 * FRAMES
         counter = iter(range(10 ** 6))
 
-        def do_import():
+        def do_import(codec):
             k = next(counter)
-            import_run(RunDir(d / f"run{k}"), Config(source=str(bag), name="rec"))
+            import_run(RunDir(d / f"run{k}"), Config(source=str(bag), name="rec",
+                                                     depth_codec=codec))
             shutil.rmtree(d / f"run{k}")
 
-        bare = median_seconds(lambda: _bare(bag), 3, warmup=True)
-        imp = median_seconds(do_import, 3, warmup=True)
+        do_import("zstd")  # warm up: imports, page cache
+        # Interleaved, so that a change of the machine's load hits all three alike.
+        t: dict[str, list[tuple[float, float]]] = {"bare": [], "zstd": [], "deflate": []}
+        for _ in range(3):
+            t["bare"].append(_timed(lambda: _bare(bag)))
+            t["zstd"].append(_timed(lambda: do_import("zstd")))
+            t["deflate"].append(_timed(lambda: do_import("deflate")))
     finally:
         if affinity:
             os.sched_setaffinity(0, affinity)
         shutil.rmtree(d, ignore_errors=True)
+    wall = {k: statistics.median(x[0] for x in v) for k, v in t.items()}
+    cpu = {k: statistics.median(x[1] for x in v) for k, v in t.items()}
     size_mb = FRAMES * 848 * 480 * 5 / 2 ** 20
+    note = f"one core; median of 3 interleaved; load average {load:.1f} on {os.cpu_count()} cores"
     return [
         {"name": f"import an 848x480 depth + colour ROS 1 bag ({FRAMES} frames, {size_mb:.0f} MiB)",
-         "value": FRAMES / imp, "unit": "frames/s", "target": ">= 90 frames/s",
-         "note": "one core; median of 3; sha256 of the bag, decode, JPEG colour and deflated "
-                 "depth per frame, fsync, manifest"},
+         "value": FRAMES / wall["zstd"], "unit": "frames/s", "target": ">= 90 frames/s",
+         "note": note + "; wall time; sha256 of the bag, decode, JPEG colour and zstd depth "
+                        "per frame, fsync, manifest"},
+        {"name": "... the same, in frames per CPU second (every thread's CPU time)",
+         "value": FRAMES / cpu["zstd"], "unit": "frames/s", "target": ">= 90 frames/s",
+         "note": "what one unloaded core would do (wall = CPU when nothing else runs and the "
+                 "fsyncs overlap the encoding)"},
+        {"name": "... with --depth-codec deflate (frame@1 files), per CPU second",
+         "value": FRAMES / cpu["deflate"], "unit": "frames/s", "target": "",
+         "note": f"wall {FRAMES / wall['deflate']:.1f} frames/s"},
         {"name": "... rosbags' bare loop over the same bag (iterate + deserialise)",
-         "value": FRAMES / bare, "unit": "frames/s", "target": "",
-         "note": "one core; median of 3; the format library's own floor"},
-        {"name": "... import time / bare loop time", "value": imp / bare, "unit": "x",
-         "target": "", "note": "what surfcli adds per frame over reading the messages"},
+         "value": FRAMES / wall["bare"], "unit": "frames/s", "target": "",
+         "note": f"wall; per CPU second {FRAMES / cpu['bare']:.0f} frames/s; the format "
+                 "library's own floor"},
+        {"name": "... import time / bare loop time", "value": wall["zstd"] / wall["bare"],
+         "unit": "x", "target": "",
+         "note": f"wall; in CPU time {cpu['zstd'] / cpu['bare']:.1f}x (deflate "
+                 f"{cpu['deflate'] / cpu['bare']:.1f}x)"},
     ]

@@ -31,6 +31,7 @@ ROBOTS = ("ur3e", "ur5e", "ur10e")
 @field_option(Config, "end_s", "--end", type=float)
 @field_option(Config, "sync_tolerance_s", "--sync-tolerance-s", type=float)
 @field_option(Config, "units", "--units", type=click.Choice(["m", "mm"]))
+@field_option(Config, "depth_codec", "--depth-codec", type=click.Choice(["zstd", "deflate"]))
 @field_option(Config, "overwrite", "--overwrite", is_flag=True)
 @json_option
 def import_(run_dir, source, as_json, **options) -> None:

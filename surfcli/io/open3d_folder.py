@@ -95,6 +95,6 @@ class Open3dRecording(Recording):
             color = read_color(cpath)
             check_sizes(raw, color, str(dpath))
             yield RecordedFrame(depth_m=raw.astype(np.float32) / np.float32(self.units_per_m),
-                                depth_scale=1.0 / self.units_per_m, color=color, K=self.K,
-                                timestamp_s=i / FPS,
+                                depth_scale=1.0 / self.units_per_m, depth_units=raw, color=color,
+                                K=self.K, timestamp_s=i / FPS,
                                 base_T_cam=None if self.poses is None else self.poses[i])

@@ -60,6 +60,10 @@ class RecordedFrame:
         Camera pose in the recording's base/world frame, None when unknown.
     joints : (6,) float64 or None
         Arm joint angles the pose came from, radians.
+    depth_units : (h, w) uint16 or None
+        The recording's own depth image that ``depth_m`` was made from (``depth_m`` =
+        ``depth_units`` x ``depth_scale``), when it is 16-bit: the capture stores it as it is
+        rather than quantising ``depth_m`` again (the same numbers, without the work).
     """
 
     depth_m: np.ndarray
@@ -69,6 +73,7 @@ class RecordedFrame:
     timestamp_s: float
     base_T_cam: np.ndarray | None = None
     joints: np.ndarray | None = None
+    depth_units: np.ndarray | None = None
 
 
 @dataclass

@@ -108,8 +108,9 @@ def _pick(reader, given: str | None, types: tuple[str, ...], role: str, prefer: 
     return [c for c in conns if c.topic == cand[0]]
 
 
-def decode_depth(msg: Any, what: str) -> tuple[np.ndarray, float]:
-    """(h, w) float32 metres and the source's metres per unit."""
+def decode_depth(msg: Any, what: str) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """(h, w) float32 metres, the source's metres per unit and, for 16-bit depth, the
+    (h, w) uint16 image in those units."""
     if hasattr(msg, "encoding"):
         enc = msg.encoding.lower()
         h, w, step = int(msg.height), int(msg.width), int(msg.step)
@@ -125,8 +126,10 @@ def decode_depth(msg: Any, what: str) -> tuple[np.ndarray, float]:
             raise InputError(f"{what}: depth image of {w}x{h} has {data.size} bytes, step {step}")
         img = data[:h * step].reshape(h, step)[:, :w * dt.itemsize].copy().view(dt)
         if scale == 1e-3:
-            return img.astype(np.float32) * np.float32(1e-3), scale
-        return np.nan_to_num(img.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0), scale
+            units = img.astype(np.uint16, copy=False)
+            return units.astype(np.float32) * np.float32(1e-3), scale, units
+        return np.nan_to_num(img.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0), scale, \
+            None
     fmt = msg.format.lower()
     buf = np.asarray(msg.data, dtype=np.uint8).tobytes()
     if "compresseddepth" in fmt:
@@ -145,7 +148,8 @@ def decode_depth(msg: Any, what: str) -> tuple[np.ndarray, float]:
     if img.ndim != 2 or img.dtype.itemsize < 2:
         raise InputError(f"{what}: compressed depth must be a 16-bit single-channel image, "
                          f"got {img.dtype} {img.shape}")
-    return img.astype(np.float32) * np.float32(1e-3), 1e-3
+    units = img.astype(np.uint16)
+    return units.astype(np.float32) * np.float32(1e-3), 1e-3, units
 
 
 def decode_color(msg: Any, what: str) -> np.ndarray:
@@ -392,14 +396,14 @@ class RosbagRecording(Recording):
             if not ok:
                 need_pose(self, self.pose_source)
                 return None
-            depth, scale = decode_depth(msg, f"{self.source}: {topic}")
+            depth, scale, units = decode_depth(msg, f"{self.source}: {topic}")
             K, (w, h) = self._info_at(t)
             if (w, h) != (depth.shape[1], depth.shape[0]):
                 raise InputError(f"{self.source}: CameraInfo says {w}x{h} but the depth image "
                                  f"is {depth.shape[1]}x{depth.shape[0]}")
             check_sizes(depth, color, f"{self.source}: {topic}")
             return RecordedFrame(depth_m=depth, depth_scale=scale, color=color, K=K,
-                                 timestamp_s=t, base_T_cam=pose, joints=q)
+                                 timestamp_s=t, base_T_cam=pose, joints=q, depth_units=units)
 
         for conn, bag_ns, raw in self.reader.messages(connections=self.depth_c + self.color_c):
             msg = self._deser(raw, conn)

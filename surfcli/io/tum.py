@@ -120,5 +120,5 @@ class TumRecording(Recording):
             color = read_color(self.color_files[order[j]])
             check_sizes(raw, color, str(dpath))
             yield RecordedFrame(depth_m=raw.astype(np.float32) / np.float32(DEPTH_FACTOR),
-                                depth_scale=1.0 / DEPTH_FACTOR, color=color, K=self.K,
-                                timestamp_s=float(t), base_T_cam=pose)
+                                depth_scale=1.0 / DEPTH_FACTOR, depth_units=raw, color=color,
+                                K=self.K, timestamp_s=float(t), base_T_cam=pose)

@@ -15,11 +15,14 @@ is taken.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import shutil
 import tempfile
 import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -30,7 +33,7 @@ from surfcli.errors import InputError
 from surfcli.rig.protocols import Rig
 from surfcli.runs.atomic import fsync_file
 from surfcli.runs.layout import CAPTURE_RIG as RIG_RECORD
-from surfcli.runs.frames import frame_filename, write_frame
+from surfcli.runs.frames import frame_bytes, frame_filename, write_frame
 from surfcli.runs.jsonio import write_json
 from surfcli.runs.rundir import RunDir
 from surfcli.runs.stale import clear_stale
@@ -177,10 +180,17 @@ class CaptureFolder:
 
     Used by ``record`` (a rig's frames) and by ``surfcli import`` (a recording's frames), so
     both write the same files the same way. ``discard`` removes the temporary folder.
+
+    ``writers > 0`` encodes, writes and fsyncs frames on that many threads while the caller
+    produces the next frame (zlib, JPEG, file writes and fsync release the GIL); ``add``
+    then returns before the frame is on disk, and a write's error surfaces at a later
+    ``add`` or at ``finish``. The folder is still renamed into place only once every frame
+    is written and synced, so a failure leaves nothing partial. ``sha256`` maps each
+    written file name to the digest of its bytes, hashed from memory as it is written.
     """
 
     def __init__(self, run: RunDir, name: str, depth_scale: float, overwrite: bool = False,
-                 color_codec: str = "jpeg"):
+                 color_codec: str = "jpeg", writers: int = 0, depth_codec: str = "deflate"):
         self.name = name
         self.final = run.capture_dir(name)
         if self.final.exists() and not overwrite:
@@ -188,6 +198,7 @@ class CaptureFolder:
                              hint="choose another --name or pass --overwrite")
         self.depth_scale = depth_scale
         self.color_codec = color_codec
+        self.depth_codec = depth_codec
         self.final.parent.mkdir(parents=True, exist_ok=True)
         clear_stale(self.final.parent)
         # the PID in the name tells the next command whether the folder's owner is still alive
@@ -196,21 +207,60 @@ class CaptureFolder:
         self.entries: list[dict[str, Any]] = []
         self.files: list[str] = []
         self.valid: list[float] = []
+        self.sha256: dict[str, str] = {}
+        self._writers = writers
+        self._pool = ThreadPoolExecutor(writers, thread_name_prefix="frame-writer") \
+            if writers > 0 else None
+        self._pending: deque[Future] = deque()
 
-    def add(self, frame, planned_base_T_cam: np.ndarray) -> None:
-        """Write one frame (without fsync: ``finish`` syncs them all once) and its pose entry."""
+    def add(self, frame, planned_base_T_cam: np.ndarray,
+            depth_units: np.ndarray | None = None) -> None:
+        """Write one frame (synced by ``finish`` or by its writer thread) and its pose entry.
+        ``depth_units``: the frame's depth already in uint16 units of the capture's
+        ``depth_scale`` (``runs.frames.frame_bytes``)."""
         fname = frame_filename(len(self.files))
-        write_frame(self.tmp / fname, frame, depth_scale=self.depth_scale,
-                    color_codec=self.color_codec, durable=False)
+        if self._pool is None:
+            write_frame(self.tmp / fname, frame, depth_scale=self.depth_scale,
+                        color_codec=self.color_codec, durable=False, depth_units=depth_units,
+                        depth_codec=self.depth_codec)
+        else:
+            # a bounded queue: at most a few frames wait in memory for a writer
+            while len(self._pending) > 2 * self._writers:
+                self._pending.popleft().result()
+            self._pending.append(self._pool.submit(self._write, fname, frame, depth_units))
         self.files.append(fname)
-        self.valid.append(float(np.mean(frame.depth_m > 0)))
+        self.valid.append(float(np.count_nonzero(frame.depth_m > 0)) / frame.depth_m.size)
         self.entries.append(_pose_entry(frame.index, planned_base_T_cam, frame, fname))
+
+    def _write(self, fname: str, frame, depth_units: np.ndarray | None) -> None:
+        data = frame_bytes(frame, self.depth_scale, self.color_codec, depth_units,
+                           self.depth_codec)
+        # straight into the hidden folder: it becomes visible only by the rename in finish
+        fd = os.open(self.tmp / fname, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        self.sha256[fname] = hashlib.sha256(data).hexdigest()
+
+    def _drain(self) -> None:
+        """Wait for every queued frame write; raise the first one's error."""
+        while self._pending:
+            self._pending.popleft().result()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def finish(self, body: dict[str, Any], rig_record: dict[str, Any] | None = None
                ) -> list[Path]:
         """Write ``trajectory.json`` (``body`` plus the poses) and, given one, the capture's
         own rig record, sync the frames and rename the folder into place, replacing an older
         capture of the name only now. Returns the final paths of the files."""
+        threaded = self._pool is not None
+        self._drain()
         write_json(self.tmp / "trajectory.json", "trajectory", 1,
                    {**body, "poses": self.entries})
         extra = []
@@ -219,8 +269,9 @@ class CaptureFolder:
             # replay or another rig must not lose the one that recorded this capture
             write_json(self.tmp / RIG_RECORD, "rig", 1, rig_record)
             extra.append(RIG_RECORD)
-        for fname in self.files:
-            fsync_file(self.tmp / fname)
+        if not threaded:  # the writer threads synced theirs
+            for fname in self.files:
+                fsync_file(self.tmp / fname)
         if self.final.exists():
             old = self.final.with_name(f".old-{self.name}-{os.getpid()}")
             os.replace(self.final, old)
@@ -231,6 +282,12 @@ class CaptureFolder:
         return [self.final / f for f in [*self.files, "trajectory.json", *extra]]
 
     def discard(self) -> None:
+        for fut in self._pending:
+            fut.cancel()
+        try:
+            self._drain()
+        except Exception:  # noqa: BLE001 - discarding after an error: the folder goes anyway
+            pass
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 

@@ -6,6 +6,10 @@ Layout of ``frame_<index:06d>.npz`` (schema ``surfcli/frame@1`` in its ``meta`` 
 key                dtype/shape  meaning
 =================  ===========  =========================================================
 depth              uint16 h×w   depth = value × depth_scale metres; 0 = no measurement
+depth_zstd         uint8 (k,)   instead of ``depth`` (``depth_codec="zstd"``, schema
+                                ``surfcli/frame@2``): the same image, little-endian uint16
+                                in row order, as one Zstandard frame; its (h, w) is
+                                ``meta["depth_shape"]``
 depth_scale        float64 ()   metres per depth unit (sensor-specific, e.g. 1e-4 m)
 color              uint8 h×w×3  colour registered to depth (``color_codec="raw"``)
 color_jpeg         uint8 (k,)   the same as a JPEG file (``color_codec="jpeg"``, default)
@@ -25,10 +29,20 @@ Colour is stored as a JPEG (quality 95) by default: a noisy colour image does no
 a mean error near one grey level, far below the colour thresholds the stages use (RUS §III-C
 uses 10). RGB-D datasets such as ScanNet store colour the same way. ``color_codec="raw"``
 keeps colour lossless.
+
+``depth_codec="zstd"`` (``surfcli import``'s default) compresses depth with Zstandard at level
+1 instead of deflate: about half the CPU time to write (1.6 ms against 3.2 ms for an 848×480
+millimetre image) and a third to read, for about 15% fewer bytes. Such a frame is still an NPZ
+(``numpy.load`` opens it) but its depth is the ``depth_zstd`` bytes, so it carries schema
+``surfcli/frame@2``: a reader that knows only ``frame@1`` refuses it by name instead of
+missing ``depth``. The default, deflate, writes ``frame@1`` files, byte for byte as before.
+Zstandard comes from ``compression.zstd`` (Python 3.14+) or its backport ``backports.zstd``
+(which ``rosbags`` also needs).
 """
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import zipfile
@@ -43,10 +57,23 @@ from surfcli.runs.atomic import atomic_open
 from surfcli.runs.jsonio import matrix4, schema_name
 
 FRAME_SCHEMA = schema_name("frame", 1)
+FRAME_SCHEMA_ZSTD = schema_name("frame", 2)
 DEFAULT_DEPTH_SCALE = 1e-4
-_REQUIRED = ("depth", "depth_scale", "K", "base_T_cam", "meta")
+_REQUIRED = ("depth_scale", "K", "base_T_cam", "meta")
 COLOR_CODECS = ("jpeg", "raw")
+DEPTH_CODECS = ("deflate", "zstd")
 JPEG_QUALITY = 95
+ZSTD_LEVEL = 1
+
+
+@functools.cache
+def _zstd():
+    # cached: a failed ``import compression`` searches sys.path again on every call
+    try:
+        from compression import zstd  # type: ignore[import-not-found]  # Python 3.14+
+    except ImportError:
+        from backports import zstd  # type: ignore[import-not-found,no-redef]
+    return zstd
 
 
 def frame_filename(index: int) -> str:
@@ -54,9 +81,12 @@ def frame_filename(index: int) -> str:
 
 
 def encode_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
-    """Quantise metres to uint16 units of ``depth_scale``; depths that do not fit become 0."""
-    q = np.rint(np.nan_to_num(depth_m, nan=0.0) / depth_scale)
-    q[(q < 0) | (q > 65535)] = 0
+    """Quantise metres to uint16 units of ``depth_scale``; depths that do not fit (negative,
+    beyond 65535 units, NaN, infinite) become 0."""
+    q = np.asarray(depth_m) / depth_scale  # float32 depth stays float32 (NumPy's promotion)
+    np.rint(q, out=q)
+    # one pass that also catches NaN (every comparison with NaN is false)
+    q[~((q >= 0) & (q <= 65535))] = 0
     return q.astype(np.uint16)
 
 
@@ -80,46 +110,83 @@ def _decode_jpeg(data: np.ndarray, what: str) -> np.ndarray:
 
 
 def write_frame(path: str | Path, frame: Frame, depth_scale: float = DEFAULT_DEPTH_SCALE,
-                color_codec: str = "jpeg", durable: bool = True) -> Path:
+                color_codec: str = "jpeg", durable: bool = True,
+                depth_units: np.ndarray | None = None, depth_codec: str = "deflate") -> Path:
     """Write ``frame`` atomically as an NPZ (see the module docstring for the layout).
 
     ``durable=False`` skips the fsync (see ``atomic_path``): the capture writer syncs its
     frames once, before it renames the finished capture folder into place.
+    ``depth_units``, ``depth_codec``: see ``frame_bytes``.
     """
     path = Path(path)
+    data = frame_bytes(frame, depth_scale, color_codec, depth_units, depth_codec)
+    with atomic_open(path, "wb", durable=durable) as fh:
+        fh.write(data)
+    return path
+
+
+def frame_bytes(frame: Frame, depth_scale: float = DEFAULT_DEPTH_SCALE,
+                color_codec: str = "jpeg", depth_units: np.ndarray | None = None,
+                depth_codec: str = "deflate") -> bytes:
+    """The bytes of ``frame``'s NPZ file (``write_frame``).
+
+    ``depth_codec``: ``deflate`` (schema ``frame@1``) or ``zstd`` (``frame@2``; see the module
+    docstring).
+
+    ``depth_units``: the depth already quantised, (h, w) uint16 in units of ``depth_scale``
+    (a recording's own 16-bit millimetres), stored as it is instead of re-quantising
+    ``frame.depth_m``; it must be the image ``depth_m`` was made from.
+    """
     if color_codec not in COLOR_CODECS:
         raise InputError(f"unknown colour codec {color_codec!r}",
                          hint="valid: " + ", ".join(COLOR_CODECS))
+    if depth_codec not in DEPTH_CODECS:
+        raise InputError(f"unknown depth codec {depth_codec!r}",
+                         hint="valid: " + ", ".join(DEPTH_CODECS))
+    if depth_units is None:
+        depth = encode_depth(frame.depth_m, depth_scale)
+    else:
+        if depth_units.dtype != np.uint16 or depth_units.shape != frame.depth_m.shape:
+            raise ValueError(f"depth_units must be uint16 {frame.depth_m.shape}, got "
+                             f"{depth_units.dtype} {depth_units.shape}")
+        depth = depth_units
     color = np.ascontiguousarray(frame.color, dtype=np.uint8)
+    meta = {"schema": FRAME_SCHEMA, "sensor": frame.sensor, "index": int(frame.index),
+            "timestamp": float(frame.timestamp)}
+    if depth_codec == "zstd":
+        packed = _zstd().compress(np.ascontiguousarray(depth, dtype="<u2").tobytes(),
+                                  level=ZSTD_LEVEL)
+        depth_entry = {"depth_zstd": np.frombuffer(packed, dtype=np.uint8)}
+        meta.update(schema=FRAME_SCHEMA_ZSTD, depth_shape=list(depth.shape))
+    else:
+        depth_entry = {"depth": depth}
     arrays: dict[str, np.ndarray] = {
-        "depth": encode_depth(frame.depth_m, depth_scale),
+        **depth_entry,
         "depth_scale": np.float64(depth_scale),
         **({"color_jpeg": _encode_jpeg(color)} if color_codec == "jpeg" else {"color": color}),
         "K": np.asarray(frame.K, dtype=np.float64),
         "base_T_cam": np.asarray(frame.base_T_cam, dtype=np.float64),
-        "meta": np.array(json.dumps({"schema": FRAME_SCHEMA, "sensor": frame.sensor,
-                                     "index": int(frame.index),
-                                     "timestamp": float(frame.timestamp),
+        "meta": np.array(json.dumps({**meta,
                                      **({"extra": frame.extra} if frame.extra else {})})),
     }
     if frame.base_T_cam_true is not None:
         arrays["base_T_cam_true"] = np.asarray(frame.base_T_cam_true, dtype=np.float64)
     if frame.joints is not None:
         arrays["joints"] = np.asarray(frame.joints, dtype=np.float64)
-    with atomic_open(path, "wb", durable=durable) as fh:
-        # numpy.savez_compressed deflates at level 6; level 1 is ~4x faster for ~10% more bytes.
-        with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
-            for key, arr in arrays.items():
-                buf = io.BytesIO()
-                np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=False)
-                # A JPEG does not deflate: store it as it is.
-                # A fixed member date: the same frame gives the same bytes on every run.
-                info = zipfile.ZipInfo(key + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.external_attr = 0o600 << 16
-                zf.writestr(info, buf.getvalue(), compresslevel=1,
-                            compress_type=zipfile.ZIP_STORED if key == "color_jpeg"
-                            else zipfile.ZIP_DEFLATED)
-    return path
+    out = io.BytesIO()
+    # numpy.savez_compressed deflates at level 6; level 1 is ~4x faster for ~10% more bytes.
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for key, arr in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=False)
+            # A JPEG or Zstandard stream does not deflate: store it as it is.
+            # A fixed member date: the same frame gives the same bytes on every run.
+            info = zipfile.ZipInfo(key + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o600 << 16
+            zf.writestr(info, buf.getbuffer(), compresslevel=1,
+                        compress_type=zipfile.ZIP_STORED
+                        if key in ("color_jpeg", "depth_zstd") else zipfile.ZIP_DEFLATED)
+    return out.getvalue()
 
 
 def read_frame(path: str | Path) -> Frame:
@@ -164,10 +231,16 @@ def _frame_from(path: Path, data: dict) -> Frame:
         raise InputError(f"{path}: frame meta is not JSON") from None
     if not isinstance(meta, dict):
         raise InputError(f"{path}: frame meta must be a JSON object")
-    if meta.get("schema") != FRAME_SCHEMA:
-        raise SchemaError(f"{path}: expected frame schema '{FRAME_SCHEMA}', found "
-                          f"{meta.get('schema')!r}")
-    depth = data["depth"]
+    if meta.get("schema") not in (FRAME_SCHEMA, FRAME_SCHEMA_ZSTD):
+        raise SchemaError(f"{path}: expected frame schema '{FRAME_SCHEMA}' or "
+                          f"'{FRAME_SCHEMA_ZSTD}', found {meta.get('schema')!r}")
+    if "depth" in data:
+        depth = data["depth"]
+    elif "depth_zstd" in data and meta["schema"] == FRAME_SCHEMA_ZSTD:
+        depth = _decode_zstd_depth(data["depth_zstd"], meta.get("depth_shape"), path)
+    else:
+        raise InputError(f"{path}: frame lacks depth" +
+                         (" (depth_zstd needs schema frame@2)" if "depth_zstd" in data else ""))
     if np.ndim(data["depth_scale"]) != 0:
         raise InputError(f"{path}: depth_scale must be one number, got an array of shape "
                          f"{np.shape(data['depth_scale'])}")
@@ -204,6 +277,28 @@ def _frame_from(path: Path, data: dict) -> Frame:
                  base_T_cam_true=true, sensor=str(meta.get("sensor", "unknown")),
                  timestamp=float(meta.get("timestamp", 0.0)), index=int(meta.get("index", 0)),
                  joints=joints, extra=dict(meta.get("extra", {})))
+
+
+def _decode_zstd_depth(packed: np.ndarray, shape, path: Path) -> np.ndarray:
+    """The (h, w) uint16 depth of a ``depth_zstd`` entry (module docstring)."""
+    if not (isinstance(shape, list) and len(shape) == 2 and
+            all(isinstance(n, int) and n > 0 for n in shape)):
+        raise InputError(f"{path}: depth_zstd needs meta depth_shape [h, w], got {shape!r}")
+    if packed.dtype != np.uint8 or packed.ndim != 1:
+        raise InputError(f"{path}: depth_zstd must be a uint8 byte string")
+    zstd = _zstd()
+    dec = zstd.ZstdDecompressor()
+    try:
+        # at most one byte more than the shape needs: a stream that claims more is refused
+        # before it can fill memory
+        raw = dec.decompress(packed.tobytes(), max_length=2 * shape[0] * shape[1] + 1)
+    except zstd.ZstdError as exc:
+        raise InputError(f"{path}: depth_zstd is corrupt ({exc})", hint="re-capture it") \
+            from None
+    if not dec.eof or len(raw) != 2 * shape[0] * shape[1]:
+        raise InputError(f"{path}: depth_zstd holds {len(raw)} bytes, depth_shape {shape} "
+                         f"needs {2 * shape[0] * shape[1]}")
+    return np.frombuffer(raw, dtype="<u2").reshape(shape).astype(np.uint16)
 
 
 def check_depth_metres(depth_m: np.ndarray, what: str) -> None:

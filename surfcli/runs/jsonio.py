@@ -30,6 +30,8 @@ def _plain(o: Any) -> Any:
     if isinstance(o, (list, tuple)):
         return [_plain(v) for v in o]
     if isinstance(o, np.ndarray):
+        if o.dtype.kind in "iub" or (o.dtype.kind == "f" and np.isfinite(o).all()):
+            return o.tolist()  # plain Python numbers already: nothing to convert (fast path)
         return _plain(o.tolist())
     if isinstance(o, (np.floating,)):
         o = float(o)

@@ -265,10 +265,13 @@ class CommandRecord:
         if p.is_file():
             self.inputs.append({"path": self.run.rel(p), "sha256": sha256_file(p)})
 
-    def output(self, path: str | Path) -> None:
+    def output(self, path: str | Path, sha256: str | None = None) -> None:
+        """Record an output file; ``sha256``: its digest when the writer hashed the bytes it
+        wrote (the file is not read again)."""
         p = Path(path)
         if p.is_file():
-            self.outputs.append({"path": self.run.rel(p), "sha256": sha256_file(p)})
+            self.outputs.append({"path": self.run.rel(p),
+                                 "sha256": sha256 if sha256 is not None else sha256_file(p)})
 
     def finish(self, status: int, error: str | None) -> None:
         entry = {"command": self.command, "argv": self.argv, "surfcli_version": __version__,

@@ -11,6 +11,8 @@ recorded (docs/import.md).
 from __future__ import annotations
 
 import hashlib
+import os
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from surfcli.errors import InputError
-from surfcli.runs.rundir import RunDir, check_name, sha256_file
+from surfcli.runs.rundir import RunDir, check_name
 from surfcli.stages.result import StageResult
 
 POSE_SOURCES = ("auto", "tf", "joints", "file", "none")
@@ -68,6 +70,10 @@ class Config:
     extrapolated pose, seconds (TUM's associate.py uses 0.02 s)."""
     units: str = "m"
     """Length unit of clouds the source holds (``m`` or ``mm``)."""
+    depth_codec: str = "zstd"
+    """Depth compression in the frame files: ``zstd`` (schema ``frame@2``, half the CPU time
+    of deflate) or ``deflate`` (``frame@1``, readable by plain ``numpy.load``); see
+    ``surfcli.runs.frames``."""
     overwrite: bool = False
     """Replace an existing capture of that name (only by a complete new one)."""
 
@@ -122,6 +128,11 @@ def check_config(config: Config) -> None:
                          hint="valid: " + ", ".join(POSE_SOURCES))
     if config.units not in UNITS:
         raise InputError(f"unknown --units {config.units!r}", hint="valid: m, mm")
+    from surfcli.runs.frames import DEPTH_CODECS
+
+    if config.depth_codec not in DEPTH_CODECS:
+        raise InputError(f"unknown --depth-codec {config.depth_codec!r}",
+                         hint="valid: " + ", ".join(DEPTH_CODECS))
     if config.every < 1:
         raise InputError(f"--every must be >= 1, got {config.every}")
     if config.sync_tolerance_s < 0:
@@ -149,15 +160,61 @@ def read_tool_T_cam(path: str | Path) -> tuple[np.ndarray, str | None]:
     return matrix4(doc, f"{path}: tool_T_cam"), None
 
 
-def source_digest(source: Path, files: list[Path]) -> str:
+def source_digest(source: Path, files: list[Path], stop: threading.Event | None = None) -> str:
     """sha256 of a file source; of a folder, the sha256 of its files' relative paths and
-    sha256s in sorted order (one digest that changes when any file read changes)."""
+    sha256s in sorted order (one digest that changes when any file read changes).
+    ``stop``: set it to abandon the hashing (the digest returned is then meaningless)."""
+
+    def file_sha(path: Path) -> str:
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            while (block := fh.read(1 << 22)) and not (stop and stop.is_set()):
+                h.update(block)
+        return h.hexdigest()
+
     if source.is_file():
-        return sha256_file(source)
+        return file_sha(source)
     h = hashlib.sha256()
     for f in sorted(set(files)):
-        h.update(f"{f.relative_to(source)}\0{sha256_file(f)}\n".encode())
+        h.update(f"{f.relative_to(source)}\0{file_sha(f)}\n".encode())
     return h.hexdigest()
+
+
+class _Digest(threading.Thread):
+    """``source_digest`` on a thread of its own, while the frames are read and written
+    (hashlib releases the GIL: on two cores the source's checksum costs no wall time)."""
+
+    def __init__(self, source: Path, files: list[Path]):
+        super().__init__(name="import-digest", daemon=True)
+        self.source, self.files = source, files
+        self.stop = threading.Event()
+        self.value: str | None = None
+        self.error: BaseException | None = None
+        self.start()
+
+    def run(self) -> None:
+        try:
+            self.value = source_digest(self.source, self.files, self.stop)
+        except BaseException as exc:  # noqa: BLE001 - re-raised by result()
+            self.error = exc
+
+    def result(self) -> str:
+        self.join()
+        if self.error is not None:
+            if isinstance(self.error, OSError):
+                raise InputError(f"{self.source}: cannot read it to checksum it "
+                                 f"({self.error})") from None
+            raise self.error
+        assert self.value is not None
+        return self.value
+
+
+def _writers() -> int:
+    """Frame writer threads: one per core this process may use, at most two (one writer
+    already overlaps its fsync with the reading on a single core)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else \
+        (os.cpu_count() or 1)
+    return max(1, min(2, cores))
 
 
 def run(run: RunDir, config: Config) -> StageResult:
@@ -187,8 +244,7 @@ def run(run: RunDir, config: Config) -> StageResult:
     folder = None
     try:
         with run.record("import", asdict(config)) as rec:
-            digest = source_digest(source, rec_src.inputs)
-            rec.inputs.append({"path": str(source.resolve()), "sha256": digest})
+            hasher = _Digest(source, list(rec_src.inputs))
             t0 = t_last = None
             size = (0, 0)
             poses = 0
@@ -198,7 +254,9 @@ def run(run: RunDir, config: Config) -> StageResult:
                                                          config.every)):
                         if folder is None:
                             folder = CaptureFolder(run, name, f.depth_scale,
-                                                   overwrite=config.overwrite)
+                                                   overwrite=config.overwrite,
+                                                   writers=_writers(),
+                                                   depth_codec=config.depth_codec)
                             size = (f.depth_m.shape[1], f.depth_m.shape[0])
                         if (f.depth_m.shape[1], f.depth_m.shape[0]) != size:
                             raise InputError(f"{source}: frame {i} is {f.depth_m.shape[1]}x"
@@ -217,12 +275,16 @@ def run(run: RunDir, config: Config) -> StageResult:
                                          else f.base_T_cam, sensor=rec_src.sensor,
                                          timestamp=f.timestamp_s - t0, index=i,
                                          joints=f.joints, extra=extra),
-                                   np.eye(4) if f.base_T_cam is None else f.base_T_cam)
+                                   np.eye(4) if f.base_T_cam is None else f.base_T_cam,
+                                   depth_units=f.depth_units
+                                   if f.depth_scale == folder.depth_scale else None)
                         bar.advance()
                 if folder is None:
                     raise InputError(f"{source}: no frame left to import (dropped: " +
                                      (", ".join(f"{n} {k}" for k, n in rec_src.dropped.items())
                                       or "the recording has no depth frames") + ")")
+                digest = hasher.result()
+                rec.inputs.append({"path": str(source.resolve()), "sha256": digest})
                 files = folder.finish({
                     "frame": "base", "units": "m", "sensor": rec_src.sensor, "rig": "import",
                     "base_T_scene": np.eye(4),
@@ -231,6 +293,7 @@ def run(run: RunDir, config: Config) -> StageResult:
                     "source": {"format": rec_src.format, "path": str(source.resolve()),
                                "sha256": digest, "pose_source": rec_src.pose_source}})
             except BaseException:
+                hasher.stop.set()
                 if folder is not None:
                     folder.discard()
                 raise
@@ -242,7 +305,7 @@ def run(run: RunDir, config: Config) -> StageResult:
                 dropped=dict(rec_src.dropped), notes=list(rec_src.notes), files=files)
             cfg = run.write_config("import", asdict(config))
             for p in [*files, cfg]:
-                rec.output(p)
+                rec.output(p, folder.sha256.get(p.name))
             rec.results.update(result.to_json())
     finally:
         rec_src.close()

@@ -167,7 +167,7 @@ def write_bag(path: Path, kind: str, frames, poses, variant: str = "tf",
 
 
 def _check(run: Path, name: str, frames, poses, depth_tol_m: float, world_T_base=None,
-           color_exact=True):
+           color_exact=True, color_where_valid=False):
     out = run / "captures" / name
     traj = json.loads((out / "trajectory.json").read_text())
     assert len(traj["poses"]) == len(frames)
@@ -178,6 +178,8 @@ def _check(run: Path, name: str, frames, poses, depth_tol_m: float, world_T_base
         assert np.max(np.abs(g.depth_m - f.depth_m)) <= depth_tol_m + 1e-6
         assert (g.depth_m > 0).sum() == pytest.approx((f.depth_m > 0).sum(), rel=1e-3)
         diff = np.abs(g.color.astype(int) - f.color.astype(int))
+        if color_where_valid:  # a cloud has no colour where it has no point
+            diff = diff[f.depth_m > 0]
         assert (diff.max() == 0) if color_exact else diff.mean() < 3  # JPEG in the frame file
         T = poses[i]
         assert np.max(np.abs(g.base_T_cam[:3, 3] - T[:3, 3])) < 1e-6
@@ -408,3 +410,119 @@ def test_failure_half_way_leaves_no_partial_capture(cli, sim, tmp_path):
     assert not caps.exists() or not any(caps.iterdir())
     man = json.loads((tmp_path / "run/run.json").read_text())["commands"][-1]
     assert man["exit_status"] == 2 and man["outputs"] == []
+
+
+# -- a folder of clouds -------------------------------------------------------------------
+
+def write_cloud_folder(root: Path, frames, poses, scale: float = 1.0, pose_file="txt",
+                       intrinsics: bool = True) -> Path:
+    """Each frame back-projected into its camera frame and written by Open3D (PLY and PCD
+    alternately), times ``scale`` (1000: millimetres), with the poses as ``poses.txt`` (TUM
+    lines) or ``poses.json`` (4x4 lists) and, optionally, the camera as intrinsic.json."""
+    import open3d as o3d
+
+    root.mkdir(parents=True)
+    for i, f in enumerate(frames):
+        pts, col = f.points_cam()
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts * scale))
+        pcd.colors = o3d.utility.Vector3dVector(col / 255.0)
+        o3d.io.write_point_cloud(str(root / f"view_{i:03d}.{'ply' if i % 2 == 0 else 'pcd'}"),
+                                 pcd)
+    T = poses.copy()
+    T[:, :3, 3] *= scale
+    if pose_file == "txt":
+        q = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+        (root / "poses.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + "".join(
+            " ".join(f"{v:.17g}" for v in (0.1 * i, *T[i, :3, 3], *q[i])) + "\n"
+            for i in range(len(T))))
+    elif pose_file == "json":
+        (root / "poses.json").write_text(json.dumps(T.tolist()))
+    if intrinsics:
+        h, w = frames[0].depth_m.shape
+        K = frames[0].K
+        o3d.io.write_pinhole_camera_intrinsic(
+            str(root / "intrinsic.json"),
+            o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    return root
+
+
+def test_cloud_folder_round_trip_and_register_score(cli, sim, tmp_path):
+    root, frames, poses = sim
+    src = write_cloud_folder(tmp_path / "clouds", frames, poses)
+    run = root / "run"
+    r = cli("import", run, src, "--name", "clouds", "--json")
+    assert r.code == 0, r
+    doc = json.loads(r.out)
+    assert doc["format"] == "folder" and doc["poses_found"] == 3 and doc["frames"] == 3
+    # Points from a depth image with this K fall back on their own pixels: the same depth
+    # (stored in 0.1 mm units, as the original), the same colour (a JPEG pass), exact poses.
+    _check(run, "clouds", frames, poses, 0.5e-4, color_exact=False, color_where_valid=True)
+    assert not doc["dropped"], doc["dropped"]
+    r = cli("register", run, "--capture", "clouds", "--json")
+    assert r.code == 0, r
+    assert json.loads(r.out)["frames"] == 3
+    s = cli("score", run, "--capture", "clouds", "--json")
+    assert s.code == 0, s
+    o = cli("score", run, "--capture", "orig", "--json")
+    assert o.code == 0, o
+    # The same points at the same poses; the colour went through a second JPEG pass (as
+    # TUM's does), which moves a few points across the subject's colour boundary.
+    a, b = json.loads(o.out), json.loads(s.out)
+    assert b["score"] == pytest.approx(a["score"], abs=0.03)
+    for k in a["metrics"]:
+        assert b["metrics"][k]["value"] == pytest.approx(a["metrics"][k]["value"], abs=0.03), k
+
+
+def test_cloud_folder_in_millimetres_and_a_virtual_camera(cli, sim, tmp_path):
+    _, frames, poses = sim
+    src = write_cloud_folder(tmp_path / "mm", frames[:2], poses[:2], scale=1000.0,
+                             pose_file="json", intrinsics=False)
+    run = tmp_path / "run"
+    _refused(cli("import", run, src), run, "--units")  # 300 mm read as 300 m
+    r = cli("import", run, src, "--units", "mm", "--json")
+    assert r.code == 0, r
+    doc = json.loads(r.out)
+    assert any("virtual camera" in n for n in doc["notes"])
+    for i, f in enumerate(frames[:2]):
+        g = read_frame(run / f"captures/mm/frame_{i:06d}.npz")
+        assert np.max(np.abs(g.base_T_cam - poses[i])) < 1e-9  # translations back in metres
+        # Every point back within half a virtual pixel sideways and 0.05 mm in depth: the
+        # cloud's nearest neighbour of each re-projected point.
+        from scipy.spatial import cKDTree
+
+        pts, _ = f.points_cam()
+        back, _ = g.points_cam()
+        d, _ = cKDTree(pts).query(back)
+        half_px = 0.5 * np.max(pts[:, 2]) / g.K[0, 0]
+        assert np.max(d) <= np.hypot(half_px, 0.5e-4) + 1e-9
+        assert len(back) >= 0.7 * len(pts)  # one pixel per median spacing keeps most points
+
+
+@pytest.mark.parametrize("content,words", [
+    ("0 0 0 0 0 0 1\n" * 3, ("line 1", "timestamp tx ty tz qx qy qz qw")),
+    ("0 0 0 0 0 0 0 2\n" * 3, ("unit length",)),
+    ("0 0 0 0 0 0 0 1\n" * 2, ("2 poses for 3 clouds",)),
+    ("0 a 0 0 0 0 0 1\n" * 3, ("not numbers",))])
+def test_cloud_folder_malformed_poses_txt(cli, sim, tmp_path, content, words):
+    _, frames, poses = sim
+    src = write_cloud_folder(tmp_path / "c", frames, poses, pose_file=None)
+    (src / "poses.txt").write_text(content)
+    run = tmp_path / "run"
+    _refused(cli("import", run, src, "--format", "folder"), run, "poses.txt", *words)
+
+
+def test_cloud_folder_malformed_poses_json_and_two_pose_files(cli, sim, tmp_path):
+    _, frames, poses = sim
+    src = write_cloud_folder(tmp_path / "c", frames, poses, pose_file="json")
+    run = tmp_path / "run"
+    (src / "poses.json").write_text(json.dumps([np.eye(3).tolist()] * 3))
+    _refused(cli("import", run, src), run, "poses.json", "4x4")
+    scaled = np.eye(4)
+    scaled[0, 0] = 2.0
+    (src / "poses.json").write_text(json.dumps([scaled.tolist()] * 3))
+    _refused(cli("import", run, src), run, "poses.json", "rigid")
+    (src / "poses.json").write_text("[[1, 2")
+    _refused(cli("import", run, src), run, "poses.json", "JSON")
+    (src / "poses.json").write_text(json.dumps(poses.tolist()))
+    (src / "poses.txt").write_text("")
+    _refused(cli("import", run, src), run, "both poses.txt and poses.json")

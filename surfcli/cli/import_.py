@@ -15,7 +15,7 @@ ROBOTS = ("ur3e", "ur5e", "ur10e")
 @click.argument("source", type=click.Path())
 @field_option(Config, "name", "--name")
 @field_option(Config, "format", "--format",
-              type=click.Choice(["auto", "realsense", "rosbag", "tum", "open3d"]))
+              type=click.Choice(["auto", "realsense", "rosbag", "tum", "open3d", "folder"]))
 @field_option(Config, "depth_topic", "--depth-topic")
 @field_option(Config, "color_topic", "--color-topic")
 @field_option(Config, "info_topic", "--info-topic")
@@ -35,8 +35,8 @@ ROBOTS = ("ur3e", "ur5e", "ur10e")
 @field_option(Config, "overwrite", "--overwrite", is_flag=True)
 @json_option
 def import_(run_dir, source, as_json, **options) -> None:
-    """Import a recording (RealSense .bag/.db3, ROS 1/2 bag, MCAP, TUM RGB-D or Open3D folder)
-    as RUN_DIR/captures/NAME/ (docs/import.md).
+    """Import a recording (RealSense .bag/.db3, ROS 1/2 bag, MCAP, TUM RGB-D or Open3D folder,
+    a folder of PLY/PCD clouds) as RUN_DIR/captures/NAME/ (docs/import.md).
 
     \b
     Examples:

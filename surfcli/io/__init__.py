@@ -24,6 +24,8 @@ READERS: dict[str, tuple[str, str, str]] = {
     "tum": ("surfcli.io.tum", "TumRecording", "TUM RGB-D folder (rgb.txt, depth.txt)"),
     "open3d": ("surfcli.io.open3d_folder", "Open3dRecording",
                "Open3D reconstruction folder (color/, depth/, intrinsic.json)"),
+    "folder": ("surfcli.io.cloud_folder", "CloudFolderRecording",
+               "folder of .ply/.pcd clouds (optional poses.txt or poses.json)"),
 }
 FORMATS = ("auto", *READERS)
 
@@ -34,7 +36,7 @@ def supported() -> str:
 
 def detect(path: Path) -> str:
     """The format of ``path`` by its layout (RealSense by its topics), or InputError."""
-    from surfcli.io import open3d_folder, realsense, rosbag, tum
+    from surfcli.io import cloud_folder, open3d_folder, realsense, rosbag, tum
 
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
@@ -44,6 +46,8 @@ def detect(path: Path) -> str:
         return "tum"
     if open3d_folder.detect(path):
         return "open3d"
+    if cloud_folder.detect(path):
+        return "folder"
     raise InputError(f"{path}: not a recording surfcli can import",
                      hint="supported: " + supported())
 

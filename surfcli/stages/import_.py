@@ -36,7 +36,8 @@ class Config:
     name: str | None = None
     """Capture name (folder under ``captures/``); default: the source's file or folder name."""
     format: str = "auto"
-    """Reader: ``auto`` (by layout), ``realsense``, ``rosbag``, ``tum``, ``open3d``."""
+    """Reader: ``auto`` (by layout), ``realsense``, ``rosbag``, ``tum``, ``open3d``, ``folder``
+    (PLY/PCD clouds)."""
     depth_topic: str | None = None
     """Bag topic of the depth images; default: the only image topic named ``*depth*``."""
     color_topic: str | None = None

@@ -108,6 +108,9 @@ def run() -> list[dict]:
             t["bare"].append(_timed(lambda: _bare(bag)))
             t["zstd"].append(_timed(lambda: do_import("zstd")))
             t["deflate"].append(_timed(lambda: do_import("deflate")))
+        if affinity and len(affinity) > 1:  # every core: two writer threads, the digest's
+            os.sched_setaffinity(0, affinity)
+            t["all cores"] = [_timed(lambda: do_import("zstd")) for _ in range(3)]
     finally:
         if affinity:
             os.sched_setaffinity(0, affinity)
@@ -128,6 +131,10 @@ def run() -> list[dict]:
         {"name": "... with --depth-codec deflate (frame@1 files), per CPU second",
          "value": FRAMES / cpu["deflate"], "unit": "frames/s", "target": "",
          "note": f"wall {FRAMES / wall['deflate']:.1f} frames/s"},
+        *([{"name": f"... the same on all {len(affinity)} cores (wall time)",
+             "value": FRAMES / wall["all cores"], "unit": "frames/s", "target": "",
+             "note": "two writer threads and the checksum beside the reader; median of 3, "
+                     "after the one-core runs"}] if "all cores" in t else []),
         {"name": "... rosbags' bare loop over the same bag (iterate + deserialise)",
          "value": FRAMES / wall["bare"], "unit": "frames/s", "target": "",
          "note": f"wall; per CPU second {FRAMES / cpu['bare']:.0f} frames/s; the format "

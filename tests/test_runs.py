@@ -109,6 +109,67 @@ def test_jpeg_colour_is_close_and_smaller(tmp_path, rng):
         write_frame(tmp_path / "x.npz", f, color_codec="png")
 
 
+def test_zstd_depth_frame_reads_back_the_same(tmp_path, rng):
+    f = _frame(rng)
+    a = read_frame(write_frame(tmp_path / "d.npz", f, color_codec="raw"))
+    p = write_frame(tmp_path / "z.npz", f, color_codec="raw", depth_codec="zstd")
+    b = read_frame(p)
+    np.testing.assert_array_equal(a.depth_m, b.depth_m)
+    np.testing.assert_array_equal(a.color, b.color)
+    assert b.index == 3 and np.allclose(b.joints, f.joints)
+    with np.load(p) as z:  # still an NPZ; depth is the zstd bytes, schema frame@2
+        assert "depth" not in z.files and z["depth_zstd"].dtype == np.uint8
+        meta = json.loads(str(z["meta"]))
+        assert meta["schema"] == "surfcli/frame@2" and meta["depth_shape"] == [48, 64]
+    # 16-bit depth handed over as it is gives the same file as quantising depth_m
+    units = np.rint(f.depth_m / 1e-4).astype(np.uint16)
+    q = write_frame(tmp_path / "u.npz", f, color_codec="raw", depth_codec="zstd",
+                    depth_units=units)
+    assert q.read_bytes() == p.read_bytes()
+    with pytest.raises(InputError, match="valid: deflate, zstd"):
+        write_frame(tmp_path / "x.npz", f, depth_codec="lz4")
+
+
+def _zstd_frame_with(tmp_path, rng, **replace):
+    p = write_frame(tmp_path / "z.npz", _frame(rng), depth_codec="zstd")
+    with np.load(p, allow_pickle=False) as z:
+        arr = {k: z[k] for k in z.files}
+    meta = json.loads(str(arr["meta"]))
+    meta.update(replace.pop("meta", {}))
+    arr["meta"] = np.array(json.dumps(meta))
+    arr.update(replace)
+    np.savez(p, **arr)
+    return p
+
+
+@pytest.mark.parametrize("replace,words", [
+    ({"depth_zstd": np.frombuffer(b"not zstd at all", np.uint8)}, "corrupt"),
+    ({"meta": {"depth_shape": [48, 65]}}, "needs 6240"),
+    ({"meta": {"depth_shape": [48]}}, "depth_shape"),
+    ({"meta": {"schema": "surfcli/frame@1"}}, "needs schema frame@2"),
+    ({"depth_zstd": np.zeros(4, np.float64)}, "uint8")])
+def test_malformed_zstd_depth_is_refused(tmp_path, rng, replace, words):
+    with pytest.raises(InputError, match=words):
+        read_frame(_zstd_frame_with(tmp_path, rng, **replace))
+
+
+def test_frame_written_by_an_earlier_version_still_reads():
+    """tests/data/frame_v1_main.npz: written by surfcli's write_frame before Zstandard depth
+    (deflated uint16 depth in 0.1 mm, JPEG colour) from depth 0.3 m + 1 mm per row and
+    column (0 at the corner), colour (16 x, 20 y, 90)."""
+    from pathlib import Path
+
+    f = read_frame(Path(__file__).parent / "data" / "frame_v1_main.npz")
+    yy, xx = np.mgrid[0:12, 0:16]
+    depth = 0.3 + 0.001 * (yy + xx)
+    depth[0, 0] = 0
+    assert np.max(np.abs(f.depth_m - depth)) <= 0.5e-4 + 1e-6
+    colour = np.stack([xx * 16, yy * 20, np.full_like(xx, 90)], -1)
+    assert np.mean(np.abs(f.color.astype(int) - colour)) < 3
+    assert f.index == 7 and f.timestamp == 1.25 and f.sensor == "d435i"
+    assert np.allclose(f.base_T_cam[:3, 3], [0.1, -0.2, 0.5])
+
+
 def test_frame_points_back_project_a_known_pixel(rng):
     f = _frame(rng)
     f.depth_m[:] = 0

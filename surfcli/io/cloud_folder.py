@@ -16,10 +16,11 @@ export them), in ``--units`` (read and checked by ``runs.clouds.read_cloud``). O
 
 Captures are depth images (``runs.frames``), and every stage reads them so: each cloud is
 z-buffered into that camera (the nearest point per pixel; colour from the point, grey when
-the cloud has none; a pixel without a point takes the nearest point's colour). A cloud that came from a depth camera with that ``intrinsic.json`` comes
-back point for point (depth within 0.05 mm, stored in 0.1 mm units); other clouds move by at
-most half a pixel sideways, and points that fall on a pixel already taken by a nearer point,
-behind the camera, or out of the image are dropped and counted in the summary.
+the cloud has none; a pixel without a point takes the nearest point's colour). A cloud that
+came from a depth camera with that ``intrinsic.json`` comes back point for point (depth
+within 0.05 mm, stored in 0.1 mm units); other clouds move by at most half a pixel
+sideways, and points that fall on a pixel already taken by a nearer point, behind the
+camera, or out of the image are dropped and counted in the summary.
 """
 
 from __future__ import annotations
@@ -107,10 +108,9 @@ def virtual_camera(clouds: list[np.ndarray]) -> tuple[np.ndarray, tuple[int, int
     spacing = float(np.median(dist[:, 1]))
     if not spacing > 0:
         raise InputError("the first cloud's points all lie on one ray from the sensor")
-    lo = np.min([_normalised(c)[1].min(axis=0) for c in clouds if len(_normalised(c)[1])],
-                axis=0)
-    hi = np.max([_normalised(c)[1].max(axis=0) for c in clouds if len(_normalised(c)[1])],
-                axis=0)
+    uvs = [uv for uv in (_normalised(c)[1] for c in clouds) if len(uv)]
+    lo = np.min([uv.min(axis=0) for uv in uvs], axis=0)
+    hi = np.max([uv.max(axis=0) for uv in uvs], axis=0)
     f = 1.0 / spacing
     side = f * float(np.max(hi - lo))
     note = f"virtual camera: one pixel per median point spacing (f = {f:.1f} px)"

@@ -127,7 +127,7 @@ def decode_depth(msg: Any, what: str) -> tuple[np.ndarray, float, np.ndarray | N
         img = data[:h * step].reshape(h, step)[:, :w * dt.itemsize].copy().view(dt)
         if scale == 1e-3:
             units = img.astype(np.uint16, copy=False)
-            return units.astype(np.float32) * np.float32(1e-3), scale, units
+            return np.multiply(units, np.float32(1e-3), dtype=np.float32), scale, units
         return np.nan_to_num(img.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0), scale, \
             None
     fmt = msg.format.lower()
@@ -149,7 +149,7 @@ def decode_depth(msg: Any, what: str) -> tuple[np.ndarray, float, np.ndarray | N
         raise InputError(f"{what}: compressed depth must be a 16-bit single-channel image, "
                          f"got {img.dtype} {img.shape}")
     units = img.astype(np.uint16)
-    return units.astype(np.float32) * np.float32(1e-3), 1e-3, units
+    return np.multiply(units, np.float32(1e-3), dtype=np.float32), 1e-3, units
 
 
 def decode_color(msg: Any, what: str) -> np.ndarray:

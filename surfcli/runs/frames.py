@@ -35,7 +35,8 @@ keeps colour lossless.
 millimetre image) and a third to read, for about 15% fewer bytes. Such a frame is still an NPZ
 (``numpy.load`` opens it) but its depth is the ``depth_zstd`` bytes, so it carries schema
 ``surfcli/frame@2``: a reader that knows only ``frame@1`` refuses it by name instead of
-missing ``depth``. The default, deflate, writes ``frame@1`` files, byte for byte as before.
+missing ``depth``. The default, deflate, writes ``frame@1`` files, byte for byte as before
+(``tests/test_runs.py`` reads one an earlier version wrote).
 Zstandard comes from ``compression.zstd`` (Python 3.14+) or its backport ``backports.zstd``
 (which ``rosbags`` also needs).
 """
@@ -179,13 +180,16 @@ def frame_bytes(frame: Frame, depth_scale: float = DEFAULT_DEPTH_SCALE,
         for key, arr in arrays.items():
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=False)
-            # A JPEG or Zstandard stream does not deflate: store it as it is.
+            # A JPEG or Zstandard stream does not deflate: store it as it is. A zstd frame
+            # stores every entry: the rest are a few hundred bytes, where setting up a
+            # deflate stream costs more than the bytes it saves.
             # A fixed member date: the same frame gives the same bytes on every run.
             info = zipfile.ZipInfo(key + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.external_attr = 0o600 << 16
             zf.writestr(info, buf.getbuffer(), compresslevel=1,
                         compress_type=zipfile.ZIP_STORED
-                        if key in ("color_jpeg", "depth_zstd") else zipfile.ZIP_DEFLATED)
+                        if depth_codec == "zstd" or key == "color_jpeg"
+                        else zipfile.ZIP_DEFLATED)
     return out.getvalue()
 
 

@@ -241,6 +241,34 @@ def test_every_start_end_select_frames(cli, sim, tmp_path):
     assert json.loads(r.out)["frames"] == 2
 
 
+def test_depth_codecs_store_the_same_depth_and_the_manifest_hashes_the_files(cli, sim,
+                                                                            tmp_path):
+    from surfcli.runs.rundir import sha256_file
+
+    _, frames, poses = sim
+    src = write_bag(tmp_path / "c.bag", "ros1", frames[:2], poses[:2])
+    run = tmp_path / "run"
+    for codec in ("zstd", "deflate"):
+        r = cli("import", run, src, "--name", codec, "--pose-source", "none",
+                "--depth-codec", codec)
+        assert r.code == 0, r
+    for i in range(2):
+        z = run / f"captures/zstd/frame_{i:06d}.npz"
+        d = run / f"captures/deflate/frame_{i:06d}.npz"
+        np.testing.assert_array_equal(read_frame(z).depth_m, read_frame(d).depth_m)
+        with np.load(d) as f:  # frame@1: plain numpy reads the recording's millimetres
+            np.testing.assert_array_equal(f["depth"], np.rint(frames[i].depth_m * 1000))
+            assert json.loads(str(f["meta"]))["schema"] == "surfcli/frame@1"
+        with np.load(z) as f:
+            assert json.loads(str(f["meta"]))["schema"] == "surfcli/frame@2"
+    # the frames' digests are hashed from the bytes the writer threads wrote
+    outputs = [o for c in json.loads((run / "run.json").read_text())["commands"]
+               for o in c["outputs"] if o["path"].startswith("captures/")]
+    assert len(outputs) == 2 * (2 + 1)  # frames, trajectory.json (config/ is rewritten)
+    for o in outputs:
+        assert sha256_file(run / o["path"]) == o["sha256"], o
+
+
 def write_tum(root: Path, frames, poses) -> Path:
     from PIL import Image
 

@@ -126,8 +126,8 @@ def run() -> list[dict]:
                         "per frame, fsync, manifest"},
         {"name": "... the same, in frames per CPU second (every thread's CPU time)",
          "value": FRAMES / cpu["zstd"], "unit": "frames/s", "target": ">= 90 frames/s",
-         "note": "what one unloaded core would do (wall = CPU when nothing else runs and the "
-                 "fsyncs overlap the encoding)"},
+         "note": "an estimate of one unloaded core: wall = CPU when nothing else runs and the "
+                 "fsyncs overlap the encoding; CPU time itself runs high under contention"},
         {"name": "... with --depth-codec deflate (frame@1 files), per CPU second",
          "value": FRAMES / cpu["deflate"], "unit": "frames/s", "target": "",
          "note": f"wall {FRAMES / wall['deflate']:.1f} frames/s"},

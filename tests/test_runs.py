@@ -153,6 +153,25 @@ def test_malformed_zstd_depth_is_refused(tmp_path, rng, replace, words):
         read_frame(_zstd_frame_with(tmp_path, rng, **replace))
 
 
+def test_damaged_zstd_frame_bytes_are_input_errors(tmp_path, rng):
+    """Truncations and flipped bytes anywhere in a zstd frame file: each read either gives
+    a frame or an InputError, never another exception."""
+    data = write_frame(tmp_path / "z.npz", _frame(rng, 24, 32), depth_codec="zstd",
+                       color_codec="raw").read_bytes()
+    damaged = [data[:n] for n in rng.integers(1, len(data), 20)]
+    for pos in rng.integers(0, len(data), 40):
+        b = bytearray(data)
+        b[pos] ^= 0xFF
+        damaged.append(bytes(b))
+    for k, blob in enumerate(damaged):
+        p = tmp_path / f"d{k}.npz"
+        p.write_bytes(blob)
+        try:
+            read_frame(p)
+        except InputError:
+            pass
+
+
 def test_frame_written_by_an_earlier_version_still_reads():
     """tests/data/frame_v1_main.npz: written by surfcli's write_frame before Zstandard depth
     (deflated uint16 depth in 0.1 mm, JPEG colour) from depth 0.3 m + 1 mm per row and

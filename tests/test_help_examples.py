@@ -3,7 +3,7 @@
 Each example runs in-process through the real entry point (the error mapping included), with
 the working directory a fresh copy of one prepared world: the scenes the examples name, a leg
 run ``runs/a`` with its top frame localized and its sweep registered, recordings to import
-(written by rosbags and PIL, as in test_import), the real captures of ``../shared/data/pcl``,
+(a TUM folder, bags written by rosbags, a millimetre cloud folder, as in test_import), the real captures of ``../shared/data/pcl``,
 and, for ``--rig hardware``, a rig file whose robot is the loopback RTDE controller
 (``rtde_peer``) and whose camera is the simulator's. ``"$(surfcli ...)"`` is substituted and
 ``| jq FILTER`` is applied to stdout by jq (``jq -e``: a null or false result fails).
@@ -105,7 +105,7 @@ def _ok(*args) -> str:
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    from test_import import TOOL_T_CAM, write_bag, write_tum
+    from test_import import TOOL_T_CAM, write_bag, write_cloud_folder, write_tum
 
     from surfcli.geometry.transforms import look_at
     from surfcli.registration.synthetic import cluttered_scene, write_capture
@@ -156,6 +156,8 @@ def world(tmp_path_factory):
         write_tum(w / "rgbd_dataset_freiburg1_xyz", frames, poses)
         write_bag(w / "scan.bag", "ros1", frames, poses, "tf")
         write_bag(w / "scan.mcap", "mcap", frames, poses, "joints")
+        write_cloud_folder(w / "phoxi_export", frames, poses, scale=1000.0, pose_file="json",
+                           intrinsics=False)  # a scanner's PLY/PCD export, in millimetres
         Path("hand_eye.json").write_text(json.dumps({"tool_T_cam": TOOL_T_CAM.tolist(),
                                                      "robot": "ur5e"}))
         shutil.rmtree("tmp_sim")

@@ -43,6 +43,7 @@ def import_(run_dir, source, as_json, **options) -> None:
       surfcli import runs/a rgbd_dataset_freiburg1_xyz
       surfcli import runs/a scan.bag --pose-source tf --base-frame base_link --camera-frame camera_optical
       surfcli import runs/a scan.mcap --pose-source joints --robot ur5e --tool-T-cam rig.json
+      surfcli import runs/a phoxi_export --format folder --units mm
     """
     from surfcli.runs.rundir import RunDir
     from surfcli.stages import import_ as stage

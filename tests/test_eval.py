@@ -123,6 +123,55 @@ def test_bad_inputs(plane):
         evaluate_cloud(np.ones((5, 3)), (np.zeros((3, 3)), np.array([[0, 1, 2]])))
     with pytest.raises(InputError):
         EvalConfig(tau_m=0)
+    with pytest.raises(InputError, match="icp_reference"):
+        EvalConfig(icp_reference="wound")
+    with pytest.raises(InputError, match="density_voxel_m"):
+        EvalConfig(density_voxel_m=0.0)
+    with pytest.raises(InputError, match="density_fill"):
+        EvalConfig(density_voxel_m=0.001, density_fill=1.5)
+
+
+def test_density_coverage_at_the_fused_voxel(plane):
+    """A plane sampled at 1 mm voxels (a fused cloud) has ~12.6 points within 2 mm: Filko's
+    60 is never met, so the raw rule reads 0 %; scaled to the voxel (half of the full
+    disc, 7 points) it reads ~100 %, and a 2 cm strip removed is missing from it."""
+    g = np.arange(-SIDE / 2 + 0.0005, SIDE / 2, 0.001)
+    X, Y = np.meshgrid(g, g)
+    vox = np.column_stack((X.ravel(), Y.ravel(), np.zeros(X.size)))
+    raw = evaluate_cloud(vox, plane, config=EvalConfig(gt_samples=20_000))
+    assert raw.coverage_density == 0.0
+    cfg = EvalConfig(gt_samples=20_000, density_voxel_m=0.001)
+    assert cfg.density_requirement() == 7
+    full = evaluate_cloud(vox, plane, config=cfg)
+    assert full.coverage_density > 0.95  # the square's 1 mm border has half discs
+    holed = evaluate_cloud(vox[np.abs(vox[:, 0]) > 0.01], plane, config=cfg)
+    assert holed.coverage_density == pytest.approx(full.coverage_density - 0.2, abs=0.02)
+    assert "scaled to the 1 mm voxels" in full.summary()["coverage"]["density_requirement"]
+    # a raw cloud denser than the requirement keeps 60
+    assert EvalConfig(density_voxel_m=0.0001).density_requirement() == 60
+
+
+def test_icp_aligns_to_the_whole_reference_before_cropping():
+    """A pit (the wound) in a plane (the skin), the cloud of both shifted 3 / 1 / 1 mm: the
+    whole-reference alignment (default) undoes the shift; cropping to the pit first (the
+    ``target`` reference) takes rim skin for wound and ends ~0.25 mm off."""
+    v, t = grid_mesh(0.08, 0.08, 0.001)
+    r2 = v[:, 0] ** 2 + v[:, 1] ** 2
+    R = 0.015
+    v = v.copy()
+    v[:, 2] = np.where(r2 < R * R, -0.006 * (1 - r2 / R ** 2), 0.0)
+    c = v[t].mean(axis=1)
+    inw = c[:, 0] ** 2 + c[:, 1] ** 2 < R * R
+    wound, skin = (v, t[inw]), (v, t[~inw])
+    P, _ = sample_mesh_uniform(v, t, 30_000, seed=1)
+    P = P[np.linalg.norm(P[:, :2], axis=1) < 0.022] + [0.003, 0.001, 0.001]
+    whole = evaluate_cloud(P, wound, [skin], EvalConfig(gt_samples=20_000, icp=True))
+    assert whole.transform[:3, 3] == pytest.approx([-0.003, -0.001, -0.001], abs=5e-5)
+    assert whole.error_stats()["mean_m"] < 5e-6
+    assert np.allclose(whole.reference_transform[:3, 3], whole.transform[:3, 3], atol=5e-5)
+    crop_first = evaluate_cloud(P, wound, [skin], EvalConfig(gt_samples=20_000, icp=True,
+                                                             icp_reference="target"))
+    assert crop_first.error_stats()["mean_m"] > 1e-4
 
 
 # -- the command ----------------------------------------------------------------------------

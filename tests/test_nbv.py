@@ -199,7 +199,17 @@ def test_nbv_venous_completes_in_two_views_with_coverage(nbv_cli, venous, tmp_pa
     r = nbv_cli("eval", run, "--scene", venous, "--input", run / "nbv/final.ply", "--icp",
                 "--json")
     assert r.code == 0, r
-    assert json.loads(r.out)["cloud_to_mesh"]["mean_m"] < 0.00015
+    given = json.loads(r.out)
+    assert given["cloud_to_mesh"]["mean_m"] < 0.00015
+    # without --input, eval of an nbv run takes nbv/final.ply, with the same figures, and
+    # its density coverage is measured at the fused cloud's 1 mm voxels (7 points in 2 mm)
+    r = nbv_cli("eval", run, "--scene", venous, "--icp", "--name", "default", "--json")
+    assert r.code == 0, r
+    dflt = json.loads(r.out)
+    assert dflt["input"].endswith("final.ply")
+    assert dflt["cloud_to_mesh"] == given["cloud_to_mesh"]
+    assert dflt["coverage"]["density_requirement"].startswith("7 points")
+    assert dflt["coverage"]["density"] > 0.9
 
 
 def test_nbv_plane_scene_no_wound_exit_1(nbv_cli, tmp_path):

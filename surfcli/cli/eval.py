@@ -26,6 +26,14 @@ from surfcli.stages.eval import INPUT_FRAMES, TARGETS, Config
 @click.option("--density-mm", type=float, default=E.density_radius_m * 1000, show_default=True,
               help="Coverage by density: neighbourhood radius (mm).")
 @field_option(E, "density_min_points", "--density-points", type=int)
+@click.option("--density-voxel-mm", type=float, default=None,
+              help="The cloud is voxel-fused at this size (mm): the density requirement is "
+                   "scaled to it (default: the nbv config's final voxel for nbv/final.ply, "
+                   "else none).")
+@click.option("--icp-reference", type=click.Choice(["scene", "target"]),
+              default=E.icp_reference, show_default=True,
+              help="--icp aligns to the whole scene near the cloud first (scene), or only to "
+                   "the cropped target (target).")
 @field_option(E, "gt_samples", "--gt-samples", type=int)
 @click.option("--no-crop", is_flag=True,
               help="Evaluate every point; by default points nearer another scene mesh (the "
@@ -35,8 +43,8 @@ from surfcli.stages.eval import INPUT_FRAMES, TARGETS, Config
 @json_option
 def eval_(run_dir, scene, capture, input, units, input_frame, name, target, tau_mm, icp,
           icp_max_mm,
-          density_mm, density_min_points, gt_samples, no_crop, seed, no_figure,
-          as_json) -> None:
+          density_mm, density_min_points, density_voxel_mm, icp_reference, gt_samples, no_crop,
+          seed, no_figure, as_json) -> None:
     """Compare a reconstruction with the scene's ground-truth surface: cloud-to-mesh error
     (Filko Table 1), accuracy, completeness, precision, recall and F-score at tau (Tanks and
     Temples), Chamfer distance (both conventions) and surface coverage.
@@ -46,6 +54,7 @@ def eval_(run_dir, scene, capture, input, units, input_frame, name, target, tau_
     \b
     Examples:
       surfcli eval runs/a --scene scenes/leg
+      surfcli eval runs/pu --scene scenes/pu --icp      # an nbv run: nbv/final.ply
       surfcli eval runs/a --scene scenes/wound --input cloud.ply --icp --json | jq .fscore
     """
     from surfcli.runs.rundir import RunDir
@@ -53,7 +62,8 @@ def eval_(run_dir, scene, capture, input, units, input_frame, name, target, tau_
 
     cfg = E(tau_m=tau_mm / 1000.0, density_radius_m=density_mm / 1000.0,
             density_min_points=density_min_points, gt_samples=gt_samples, crop=not no_crop,
-            icp=icp, icp_max_distance_m=icp_max_mm / 1000.0, seed=seed)
+            density_voxel_m=None if density_voxel_mm is None else density_voxel_mm / 1000.0,
+            icp=icp, icp_reference=icp_reference, icp_max_distance_m=icp_max_mm / 1000.0, seed=seed)
     result = stage.run(RunDir(run_dir), Config(scene=scene, capture=capture, input=input,
                                                units=units,
                                                input_frame=input_frame, name=name,

@@ -54,6 +54,17 @@ class EvalConfig:
     surface samples in a circular area with radius of 2 mm")."""
     density_min_points: int = 60
     """Coverage by density: reconstructed points required within ``density_radius_m``."""
+    density_voxel_m: float | None = None
+    """The voxel of a voxel-fused cloud (``nbv/final.ply``: 1 mm). Such a cloud has at most
+    about pi r^2 / voxel^2 points within r (12.6 at 2 mm and 1 mm voxels), so Filko's 60,
+    stated for raw recordings, is never met and the density coverage would read 0. With a
+    voxel the requirement becomes the smaller of ``density_min_points`` and
+    ``density_fill`` of that full count (``density_requirement``). None: the cloud is
+    raw."""
+    density_fill: float = 0.5
+    """Share of a fully sampled neighbourhood's voxels required with ``density_voxel_m``
+    (not in the paper: half the voxels of the 2 mm disc tells a surface sampled at the fused
+    resolution from a hole or a grazing streak, whose discs are at most half full)."""
     gt_samples: int = 100_000
     """Ground-truth samples, uniform by area, for completeness, recall and coverage; the
     standard error of a share is <= 0.5/sqrt(n) = 0.16 percentage points."""
@@ -67,6 +78,14 @@ class EvalConfig:
     """ICP correspondence distance (m)."""
     icp_max_iterations: int = 50
     """ICP iterations."""
+    icp_reference: str = "scene"
+    """What ICP aligns to. ``scene`` (default): first to the whole reference near the cloud
+    (the target and the other scene meshes: wound and skin, as Filko aligned each model to
+    the phantom's reference model in CloudCompare), windows ``icp_max_distance_m`` then
+    1 mm, then crop and a fine ICP to the target. ``target``: crop first and align to the
+    target alone; with a few mm of offset the crop takes skin by a wound's rim for wound
+    and the ICP then pulls the wound onto it (on an NBV run of the pressure ulcer 0.111 mm
+    against 0.066 mm after the whole-reference alignment)."""
     seed: int = 0
     """Seed of the ground-truth sampling."""
 
@@ -75,6 +94,13 @@ class EvalConfig:
         for name in ("tau_m", "density_radius_m", "icp_max_distance_m"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.icp_reference not in ("scene", "target"):
+            raise InputError(f"icp_reference must be scene or target, got "
+                             f"{self.icp_reference!r}")
+        if self.density_voxel_m is not None and not self.density_voxel_m > 0:
+            raise InputError(f"density_voxel_m must be > 0, got {self.density_voxel_m}")
+        if not 0 < self.density_fill <= 1:
+            raise InputError(f"density_fill must be in (0, 1], got {self.density_fill}")
         if self.density_min_points < 1 or self.gt_samples < 1 or self.icp_max_iterations < 1:
             raise InputError("density_min_points, gt_samples and icp_max_iterations must be "
                              ">= 1")
@@ -88,6 +114,14 @@ class EvalConfig:
         d = asdict(self)
         d["error_thresholds_m"] = list(self.error_thresholds_m)
         return d
+
+    def density_requirement(self) -> int:
+        """Points required within ``density_radius_m`` for a sample to count as dense."""
+        n = int(self.density_min_points)
+        if self.density_voxel_m is None:
+            return n
+        full = np.pi * self.density_radius_m ** 2 / self.density_voxel_m ** 2
+        return max(1, min(n, int(np.ceil(self.density_fill * full))))
 
 
 @dataclass
@@ -114,6 +148,9 @@ class EvalResult:
         Applied to the reconstruction before measuring (identity without ICP).
     icp_fitness, icp_rmse : float or None
     config : EvalConfig
+    reference_transform : (4, 4) float64
+        The whole-reference part of ``transform`` (``icp_reference = scene``; identity
+        otherwise): ``transform = fine @ reference_transform``.
     """
 
     points: np.ndarray
@@ -128,6 +165,7 @@ class EvalResult:
     icp_fitness: float | None = None
     icp_rmse: float | None = None
     config: EvalConfig = field(default_factory=EvalConfig)
+    reference_transform: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     # -- measures -------------------------------------------------------------------------
     def error_stats(self) -> dict[str, Any]:
@@ -196,10 +234,16 @@ class EvalResult:
                         "rec->gt is point-to-mesh, gt->rec is sample-to-nearest-point"},
             "coverage": {"within_tau": self.coverage_tau,
                          "density": self.coverage_density,
-                         "density_requirement": f"{cfg.density_min_points} points within "
-                                                f"{cfg.density_radius_m * 1000:g} mm",
+                         "density_requirement": f"{cfg.density_requirement()} points "
+                                                f"within {cfg.density_radius_m * 1000:g} mm"
+                                                + ("" if cfg.density_voxel_m is None else
+                                                   f" ({cfg.density_min_points} scaled to "
+                                                   f"the {cfg.density_voxel_m * 1000:g} mm "
+                                                   f"voxels of the fused cloud)"),
                          "gt_area_m2": self.gt_area, "gt_samples": int(len(self.gt_points))},
             "icp": {"applied": cfg.icp, "transform": self.transform,
+                    "reference": cfg.icp_reference if cfg.icp else None,
+                    "reference_transform": self.reference_transform,
                     "fitness": self.icp_fitness, "inlier_rmse_m": self.icp_rmse},
             "config": cfg.to_dict(),
         }
@@ -284,6 +328,42 @@ def icp_align(points: np.ndarray, gt_points: np.ndarray, gt_normals: np.ndarray,
     return np.asarray(res.transformation), float(res.fitness), float(res.inlier_rmse)
 
 
+def reference_samples(points: np.ndarray, meshes: Sequence[Mesh], margin_m: float = 0.01,
+                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Oriented samples (0.5 mm apart on average, 50k-400k) of the union of ``meshes``
+    within ``margin_m`` of the bounding box of ``points``: the reference the whole-scene
+    alignment uses."""
+    v, t = merge_meshes(list(meshes))
+    P = np.asarray(points, float)
+    lo, hi = P.min(0) - margin_m, P.max(0) + margin_m
+    area = float(np.prod(hi[:2] - lo[:2])) + 1e-9
+    n = int(np.clip(area / (0.0005 ** 2), 50_000, 400_000))
+    S, tri = sample_mesh_uniform(v, t, 4 * n, seed=seed)
+    keep = np.all((S >= lo) & (S <= hi), axis=1)
+    S, tri = S[keep], tri[keep]
+    nrm = np.cross(v[t[tri, 1]] - v[t[tri, 0]], v[t[tri, 2]] - v[t[tri, 0]])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    return S, nrm
+
+
+def align_to_reference(points: np.ndarray, meshes: Sequence[Mesh],
+                       windows_m: Sequence[float] = (0.005, 0.001), margin_m: float = 0.01,
+                       seed: int = 0, max_iterations: int = 50) -> np.ndarray:
+    """(4, 4) transform that moves ``points`` onto the union of ``meshes`` (the whole
+    reference: target and surroundings) by point-to-plane ICP with shrinking windows."""
+    P = np.asarray(points, float)
+    S, nrm = reference_samples(P, meshes, margin_m, seed)
+    T = np.eye(4)
+    Q = P.copy()
+    if not len(S):
+        return T
+    for w in windows_m:
+        D, _, _ = icp_align(Q, S, nrm, float(w), max_iterations)
+        Q = Q @ D[:3, :3].T + D[:3, 3]
+        T = D @ T
+    return T
+
+
 def evaluate_cloud(points: np.ndarray, target: Mesh, others: Sequence[Mesh] = (),
                    config: EvalConfig | None = None) -> EvalResult:
     """Compare a reconstruction with a ground-truth mesh.
@@ -320,6 +400,13 @@ def evaluate_cloud(points: np.ndarray, target: Mesh, others: Sequence[Mesh] = ()
     if not gt_area > 0:
         raise InputError("ground-truth mesh has zero area")
 
+    reference = np.eye(4)
+    if cfg.icp and cfg.icp_reference == "scene":
+        # the whole reference first: the crop below then sees the cloud where it belongs
+        reference = align_to_reference(points, [target, *others],
+                                       (cfg.icp_max_distance_m, 0.001), seed=cfg.seed,
+                                       max_iterations=cfg.icp_max_iterations)
+        points = points @ reference[:3, :3].T + reference[:3, 3]
     dist, is_target = point_to_mesh(points, target, others)
     n_cropped = int((~is_target).sum())
     if n_cropped:
@@ -342,21 +429,23 @@ def evaluate_cloud(points: np.ndarray, target: Mesh, others: Sequence[Mesh] = ()
                                              cfg.icp_max_distance_m, cfg.icp_max_iterations)
         points = points @ transform[:3, :3].T + transform[:3, 3]
         dist, _ = point_to_mesh(points, target)
+        transform = transform @ reference
 
     # Truth -> reconstruction: one bounded k-NN query gives both the nearest distance and the
     # density test (the k-th neighbour within the radius); samples with no point within the
     # radius get their nearest distance from a second, unbounded query.
     tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
-    k = min(cfg.density_min_points, len(points))
+    need = cfg.density_requirement()
+    k = min(need, len(points))
     d, _ = tree.query(gt_points, k=k, distance_upper_bound=cfg.density_radius_m, workers=-1)
     d = d.reshape(len(gt_points), k)
     gt_dist = d[:, 0].copy()
     far = ~np.isfinite(gt_dist)
     if far.any():
         gt_dist[far], _ = tree.query(gt_points[far], k=1, workers=-1)
-    dense = np.isfinite(d[:, -1]) if len(points) >= cfg.density_min_points \
+    dense = np.isfinite(d[:, -1]) if len(points) >= need \
         else np.zeros(len(gt_points), bool)
     return EvalResult(points=points, distances=dist, n_input=n_input, n_cropped=n_cropped,
                       gt_points=gt_points, gt_distances=gt_dist, gt_dense=dense,
                       gt_area=gt_area, transform=transform, icp_fitness=fitness,
-                      icp_rmse=rmse, config=cfg)
+                      icp_rmse=rmse, config=cfg, reference_transform=reference)

@@ -64,28 +64,12 @@ class NbvEvalConfig:
 def align_to_reference(points: np.ndarray, meshes, config: NbvEvalConfig | None = None,
                        seed: int = 0) -> np.ndarray:
     """(4, 4) transform that moves ``points`` (scene frame) onto the union of ``meshes``
-    ((vertices, triangles) pairs) by point-to-plane ICP."""
-    from surfcli.evaluation.accuracy import icp_align, merge_meshes
-    from surfcli.geometry.sampling import sample_mesh_uniform
+    ((vertices, triangles) pairs) by point-to-plane ICP (``surfcli.evaluation.accuracy``'s,
+    the one ``eval --icp`` runs)."""
+    from surfcli.evaluation.accuracy import align_to_reference as align
 
     cfg = config or NbvEvalConfig()
-    P = np.asarray(points, float)
-    v, t = merge_meshes(list(meshes))
-    lo, hi = P.min(0) - cfg.reference_margin_m, P.max(0) + cfg.reference_margin_m
-    area = float(np.sum(np.prod(hi[:2] - lo[:2]))) + 1e-9
-    n = int(np.clip(area / (0.0005 ** 2), 50_000, 400_000))
-    S, tri = sample_mesh_uniform(v, t, 4 * n, seed=seed)
-    keep = np.all((S >= lo) & (S <= hi), axis=1)
-    S, tri = S[keep], tri[keep]
-    nrm = np.cross(v[t[tri, 1]] - v[t[tri, 0]], v[t[tri, 2]] - v[t[tri, 0]])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-    T = np.eye(4)
-    Q = P.copy()
-    for w in cfg.icp_windows_m:
-        D, _, _ = icp_align(Q, S, nrm, w, 50)
-        Q = Q @ D[:3, :3].T + D[:3, 3]
-        T = D @ T
-    return T
+    return align(points, meshes, cfg.icp_windows_m, cfg.reference_margin_m, seed)
 
 
 def wound_samples(scene, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -131,22 +115,36 @@ def visibility_matrix(scene, samples: np.ndarray, normals: np.ndarray, reach_che
     """The reachable hemisphere views (k, 4, 4) (scene frame), the (k, n) bool matrix of the
     wound samples each sees (see the module docstring), and the number of view directions
     tried."""
-    from surfcli.nbv.scoring import Camera, visible
-    from surfcli.rig.sim.raycast import SceneRaycaster
-
     cfg = config or NbvEvalConfig()
-    cam = Camera.from_sensor(sensor)
     V = hemisphere_views(samples.mean(axis=0), distance_m, cfg)
     ok, _ = reach_check(np.asarray(base_T_scene) @ V)
     ok = ok.reshape(-1, cfg.rolls)
     Vg = V.reshape(-1, cfg.rolls, 4, 4)
     first = np.argmax(ok, axis=1)
     views = Vg[np.arange(len(Vg)), first][ok.any(axis=1)]
-    graze = float(getattr(sensor, "params", {}).get(cfg.incidence_param, 60.0))
-    B = float(getattr(sensor, "baseline_m", 0.0) or 0.0)
+    if not len(views):
+        return views, np.zeros((0, len(samples)), bool), len(Vg)
+    return views, views_see(scene, samples, normals, views, sensor, cfg), len(Vg)
+
+
+def views_see(scene, samples: np.ndarray, normals: np.ndarray, views: np.ndarray, sensor,
+              config: NbvEvalConfig | None = None) -> np.ndarray:
+    """(k, n) bool: which of the wound ``samples`` each scene-frame camera pose of ``views``
+    sees, on the oracle's visibility (module docstring: frustum, incidence within the
+    dropout onset, free line of sight for camera and emitter). Applied to the poses a
+    planner chose, it gives their coverage on the same footing as the oracle's, apart from
+    the sensor's density (``evaluate_nbv``'s ``coverage_visibility``)."""
+    from surfcli.nbv.scoring import Camera, visible
+    from surfcli.rig.sim.raycast import SceneRaycaster
+
+    cfg = config or NbvEvalConfig()
+    views = np.asarray(views, float).reshape(-1, 4, 4)
     M = np.zeros((len(views), len(samples)), bool)
     if not len(views):
-        return views, M, len(Vg)
+        return M
+    cam = Camera.from_sensor(sensor)
+    graze = float(getattr(sensor, "params", {}).get(cfg.incidence_param, 60.0))
+    B = float(getattr(sensor, "baseline_m", 0.0) or 0.0)
     rc = SceneRaycaster(scene)
     # two-sided (the mesh winding is not relied on; the ray cast decides occlusion)
     vis = visible(views, samples, normals, cam, graze) | visible(views, samples, -normals,
@@ -159,7 +157,7 @@ def visibility_matrix(scene, samples: np.ndarray, normals: np.ndarray, reach_che
         if B:
             ok_c &= rc.visible(samples[idx], T[:3, 3] + B * T[:3, 0], tol_m=1e-3)
         M[i, idx[ok_c]] = True
-    return views, M, len(Vg)
+    return M
 
 
 def reachable_visible(scene, samples: np.ndarray, normals: np.ndarray, reach_check,
@@ -209,14 +207,16 @@ def evaluate_nbv(res, scene, base_T_scene: np.ndarray, reach_check, sensor, dist
         raw.append(p[res.voi.contains(p)])
     raw = np.concatenate(raw) @ S[:3, :3].T + S[:3, 3]
     fin = res.final_cloud(0.001, crop_to_voi=True).points @ S[:3, :3].T + S[:3, 3]
-    meshes = [(m.vertices, m.triangles) for m in scene.meshes]
-    A = align_to_reference(fin, meshes, cfg)
-    fin = fin @ A[:3, :3].T + A[:3, 3]
-    raw = raw @ A[:3, :3].T + A[:3, 3]
     w = scene.by_role("wound")[0]
     others = [(m.vertices, m.triangles) for m in scene.meshes if m.role != "wound"]
+    # the evaluator of `surfcli eval --icp` (whole-reference alignment, crop, fine ICP)
     ev = evaluate_cloud(fin, (w.vertices, w.triangles), others,
-                        EvalConfig(gt_samples=cfg.gt_samples, icp=True))
+                        EvalConfig(gt_samples=cfg.gt_samples, icp=True,
+                                   icp_max_distance_m=cfg.icp_windows_m[0],
+                                   icp_reference="scene"))
+    A = ev.reference_transform
+    fin = fin @ A[:3, :3].T + A[:3, 3]
+    raw = raw @ A[:3, :3].T + A[:3, 3]
     d = ev.distances
     G, N = wound_samples(scene, cfg.gt_samples)
     cnt = cKDTree(raw).query_ball_point(G, cfg.density_radius_m, return_length=True,
@@ -232,6 +232,11 @@ def evaluate_nbv(res, scene, base_T_scene: np.ndarray, reach_check, sensor, dist
         raise ValueError(f"reachable: {len(rv)} samples, the evaluation has {len(G)}")
     share = lambda m, den: float(np.mean(m[den])) if den.any() else float("nan")  # noqa: E731
     allm = np.ones(len(G), bool)
+    # the recorded views on the oracle's visibility: what the planner's choice is worth on
+    # the oracle's own terms (the density figures add the sensor's sampling to it)
+    Vs = np.stack([S @ c.frame.base_T_cam for c in res.cycles])
+    seen_by = views_see(scene, G, N, Vs, sensor, cfg)
+    vis_cum = np.logical_or.accumulate(seen_by, axis=0)
     return {"mean_mm": 1000 * float(d.mean()), "std_mm": 1000 * float(d.std()),
             "lt_015": float(np.mean(d < 1.5e-4)), "lt_025": float(np.mean(d < 2.5e-4)),
             "lt_05": float(np.mean(d < 5e-4)), "n_points": int(len(d)),
@@ -239,6 +244,8 @@ def evaluate_nbv(res, scene, base_T_scene: np.ndarray, reach_check, sensor, dist
             "coverage_dense_all": share(dense, allm),
             "coverage_dense_reachable": share(dense, rv),
             "coverage_2mm_all": share(near, allm), "coverage_2mm_reachable": share(near, rv),
+            "coverage_visibility": share(vis_cum[-1], rv),
+            "coverage_visibility_per_view": [round(share(c, rv), 4) for c in vis_cum],
             "reachable_visible_share": float(rv.mean()), **info}
 
 

@@ -19,7 +19,8 @@ class Config:
     scene: str
     """Scene folder with the ground truth (the one the run captured)."""
     capture: str | None = None
-    """Evaluate the composite of this capture (default: the run's only capture)."""
+    """Evaluate the composite of this capture (default: the run's only capture; for a run
+    of ``nbv``, whose only recordings are its own, its fused model ``nbv/final.ply``)."""
     input: str | None = None
     """Evaluate this cloud file (PLY, PCD, NPZ) instead."""
     units: str = "m"
@@ -70,7 +71,8 @@ def run(run, config: Config) -> StageResult:
               (role == "subject" and m.role == "wound")]
     if config.input is None:
         run.require()
-    rec = load_reconstruction(run, config.capture, config.input, cluster=False,
+    input_path, cfg = _nbv_default(run, config, cfg)
+    rec = load_reconstruction(run, config.capture, input_path, cluster=False,
                               units=config.units)
     name = check_name(rec.name if config.name is None else config.name, "result name")
     for w in rec.warnings:
@@ -78,7 +80,7 @@ def run(run, config: Config) -> StageResult:
 
     # The truth lives in the scene frame; clouds in the base frame (docs/run-directory.md).
     pts = rec.cloud.points
-    if not (config.input and config.input_frame == "scene"):
+    if not (input_path and config.input_frame == "scene"):
         base_T_scene = rec.base_T_scene if rec.base_T_scene is not None else np.eye(4)
         pts = (pts - base_T_scene[:3, 3]) @ base_T_scene[:3, :3]  # scene_T_base @ p
     run.ensure()
@@ -121,3 +123,35 @@ def run(run, config: Config) -> StageResult:
                                             f"{result.coverage_density:.1%}"),
             ("file", out)],
         files=files, warnings=list(rec.warnings))
+
+
+def _nbv_default(run, config: Config, cfg: EvalConfig) -> tuple[str | None, EvalConfig]:
+    """The cloud ``eval`` reads and its metrics' settings: ``nbv/final.ply`` when no capture
+    or file is named and the run's only recordings are nbv's (none in simulation, the
+    ``nbv`` capture on hardware); for that fused model the density requirement is scaled to
+    its voxels (``EvalConfig.density_voxel_m``, the nbv config's ``final_voxel_m``)."""
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    from surfcli.errors import InputError
+    from surfcli.runs import layout
+
+    final = run.path(layout.NBV_FINAL)
+    path = config.input
+    if path is None and config.capture is None and final.is_file() and \
+            set(run.captures()) <= {"nbv"}:
+        path = str(final)
+    if path is None or not final.is_file() or Path(path).resolve() != final.resolve():
+        return path, cfg
+    voxel = 0.001
+    cpath = run.config_path("nbv")
+    if cpath.is_file():
+        try:
+            voxel = float(json.loads(cpath.read_text())["config"]["final_voxel_m"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise InputError(f"{cpath}: not an nbv config ({type(exc).__name__}: {exc})",
+                             hint="re-run 'surfcli nbv', or pass --input FILE") from None
+    if cfg.density_voxel_m is None:
+        cfg = dataclasses.replace(cfg, density_voxel_m=voxel)
+    return path, cfg

@@ -9,7 +9,9 @@
    and then measures them against the wound: that, not the sensor, made the > 0.5 mm tail
    (relative registration residuals are 0.15-0.2 mm; with true poses 99.97 % < 0.5 mm).
 2. **Accuracy**: ``evaluate_cloud`` (cloud-to-mesh, crop to the wound, its fine ICP) on the
-   aligned final cloud.
+   aligned final cloud. Steps 1 and 2 are one call, ``evaluate_cloud`` with ``icp=True`` and
+   ``icp_reference="scene"``: the evaluator of ``surfcli eval --icp`` (and so of ``scan --job
+   wound``), not a second implementation.
 3. **Coverage of the wound surface**, two denominators: the whole wound surface, and the part
    of it that *some reachable view can see*: candidate views on a hemisphere about the wound
    centre at the recording distance (polar 0-80 deg, 24 azimuths, 4 rolls), kept if the arm

@@ -334,7 +334,7 @@ def _merged(base: dict, over: dict) -> dict:
 
 
 def _study_case(kind: str, seed: int, robot: str, sensor: str, max_views: int = 8,
-                settings: dict | None = None) -> dict:
+                settings: dict | None = None, time_limit_s: float = 60.0) -> dict:
     """One phantom x seed x rig of the oracle study: NBV's views and coverage against the
     exact optimum of the candidate set (``surfcli.nbv.evaluation``'s MILP oracle) at the
     number of views NBV used, the fewest candidate views the oracle needs for the coverage
@@ -379,15 +379,46 @@ def _study_case(kind: str, seed: int, robot: str, sensor: str, max_views: int = 
                       _min_nb(rig, cfg), ecfg, reachable=(seen, {"views": n_dirs,
                                                                  "reachable": len(M)}))
     cov = ev["coverage_dense_reachable"]
-    opt = max_coverage_exact(M, res.views, time_limit_s=30.0)
-    mv = min_views_exact(M, min(max(cov, 1e-6), 1.0), time_limit_s=60.0)
+    opt = max_coverage_exact(M, res.views, time_limit_s=time_limit_s)
+    mv = min_views_exact(M, min(max(cov, 1e-6), 1.0), time_limit_s=2 * time_limit_s)
+    greedy = greedy_curve(M, max(res.views, 12))
+    # under load HiGHS may stop at its time limit with a poor incumbent (or none): the
+    # optimum lies in [best known, proven bound]; greedy's k views are a known solution
+    g_k = greedy[min(res.views, len(greedy)) - 1] if greedy else 0.0
+    best = max(opt.share if np.isfinite(opt.share) else 0.0, g_k)
+    ub = opt.bound if opt.optimal or np.isfinite(opt.bound) else 1.0
+    g_fewest = next((i + 1 for i, g in enumerate(greedy) if g >= cov), None)
+    out.update({"oracle_best_known": round(best, 4), "oracle_upper_bound": round(ub, 4),
+                "ratio_conservative": round(cov / ub, 4) if ub > 0 else None,
+                "ratio_vs_best_known": round(cov / best, 4) if best > 0 else None,
+                "ratio_vis_vs_best_known": round(ev["coverage_visibility"] / best, 4)
+                if best > 0 else None,
+                "greedy_fewest_views": g_fewest,
+                "fewest_lower_bound": None if not np.isfinite(mv.bound) else int(mv.bound)})
     out.update({"coverage": round(cov, 4), "coverage_2mm": round(ev["coverage_2mm_reachable"], 4),
+                "coverage_vis": round(ev["coverage_visibility"], 4),
+                "coverage_vis_per_view": ev["coverage_visibility_per_view"],
+                "ratio_vis": round(ev["coverage_visibility"] / opt.share, 4)
+                if opt.share > 0 else None,
+                "greedy_per_view": greedy[:res.views],
                 "oracle_at_views": round(opt.share, 4), "oracle_optimal": bool(opt.optimal),
                 "ratio": round(cov / opt.share, 4) if opt.share > 0 else None,
                 "oracle_fewest_views": int(mv.k), "fewest_optimal": bool(mv.optimal),
                 "view_excess": res.views - int(mv.k),
                 "reachable_visible_share": round(ev["reachable_visible_share"], 4),
                 "mean_mm": round(ev["mean_mm"], 4), "lt_05": round(ev["lt_05"], 4)})
+    return out
+
+
+def greedy_curve(M: np.ndarray, k: int) -> list[float]:
+    """Greedy set cover on the bool (views, samples) matrix ``M``: the share of what any
+    view sees after 1..k views."""
+    seen = M.any(axis=0)
+    cov = np.zeros(M.shape[1], bool)
+    out = []
+    for _ in range(min(k, len(M))):
+        cov |= M[int(np.argmax((M & ~cov).sum(axis=1)))]
+        out.append(round(float(cov[seen].mean()), 4) if seen.any() else 0.0)
     return out
 
 

@@ -51,6 +51,8 @@ def main() -> int:
                           "empty": sum(c.empty for c in res.cycles),
                           "align": [(c.alignment or {}).get("status") for c in res.cycles],
                           "cov": round(ev["coverage_dense_reachable"], 4),
+                          "cov_vis": ev["coverage_visibility_per_view"],
+                          "greedy": ev["greedy"][:res.views],
                           "mean": round(ev["mean_mm"], 4), "lt05": round(ev["lt_05"], 4),
                           "s": round(wall, 1)}), flush=True)
     return 0

@@ -385,6 +385,7 @@ def test_nbv_venous_targets_on_ground_truth(venous):
     cfg = NbvConfig()
     res = run_nbv(rig, cfg)
     assert res.failure is None and 1 <= res.views <= 2 and res.stop_reason == "complete"
+    assert res.completeness == "complete", res.unseen  # nothing unseen in the volume
     arm = rig.robot
     reach = arm_reach(arm.model, rig.tool_T_cam, arm.collider, rig.base_T_scene, arm.sensor)
     mn = cl.scaled_min_neighbours(60, float(rig.camera.sensor.K[0, 0]), cfg.d_rec())
@@ -413,7 +414,8 @@ def test_nbv_pressure_stops_by_itself_within_five_views(pressure):
     cfg = NbvConfig(max_views=8)
     res = run_nbv(rig, cfg)
     assert res.failure is None and 2 <= res.views <= 5, res.summary()
-    assert res.stop_reason in ("complete", "no reachable hypothesis")
+    assert res.stop_reason in ("complete", "no reachable hypothesis") \
+        or res.stop_reason.startswith("incomplete: ")
     arm = rig.robot
     reach = arm_reach(arm.model, rig.tool_T_cam, arm.collider, rig.base_T_scene, arm.sensor)
     mn = cl.scaled_min_neighbours(60, float(rig.camera.sensor.K[0, 0]), cfg.d_rec())

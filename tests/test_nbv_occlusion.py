@@ -259,3 +259,39 @@ def test_voxel_map_plate_free_occupied_unknown_and_gain():
     g = unknown_gain(np.stack([above, below]), cells, cam, ks, end_tolerance_m=0.005)
     in_view = unknown_gain(below[None], cells, cam, None)[0]
     assert g[0] == 0 and g[1] == in_view > 0
+
+
+def test_unseen_audit_counts_the_hole_and_what_the_arm_reaches():
+    """The end-of-run audit on the plate: fully recorded, nothing unseen; with the 4 cm
+    hole, the unknown cells beside the free space are counted (their volume at 1 cm cells);
+    an arm that reaches no view leaves all of it unreachable, one that reaches every view
+    reaches some of it through the hole."""
+    from surfcli.nbv.occlusion import KnownScene, OcclusionConfig
+    from surfcli.nbv.planner import Reach
+    from surfcli.nbv.scoring import Camera
+    from surfcli.nbv.unknown_space import UnknownSpaceConfig, unseen_audit
+    from surfcli.nbv.voi import OrientedBox
+
+    f, T = _plate_frame()
+    box = OrientedBox(np.array([0.0, 0, 0.105]), np.eye(3), np.array([0.05, 0.05, 0.03]))
+    cfg = UnknownSpaceConfig(voxel_m=0.01, margin_m=0.02, ray_stride_px=1)
+    cam = Camera(f.K, 64, 48, 0.02, 1.0)
+    every = Reach(lambda P: (np.ones(len(P), bool), np.array([""] * len(P))))
+    none = Reach(lambda P: (np.zeros(len(P), bool), np.array(["no"] * len(P))))
+    ks = KnownScene(np.eye(4), None, OcclusionConfig())
+    ks.set_recordings([(f, T)])
+    full = unseen_audit([(f, T)], box, cfg, cam, ks, every, np.array([0.0, 0, 1]), 0.5)
+    assert full["cells"] == 0 and full["volume_cm3"] == 0.0
+    d = f.depth_m.copy()
+    d[20:28, 28:36] = 0
+    f2 = type(f)(d, f.K)
+    ks.set_recordings([(f2, T)])
+    holed = unseen_audit([(f2, T)], box, cfg, cam, ks, every, np.array([0.0, 0, 1]), 0.5)
+    assert holed["cells"] > 0
+    assert holed["volume_cm3"] == pytest.approx(holed["cells"] * 1.0)  # 1 cm^3 cells
+    assert holed["opening_cm2"] == pytest.approx(100.0)  # the 10 x 10 cm box
+    assert holed["unseen_depth_mm"] == pytest.approx(10 * holed["cells"] / 100.0)
+    assert holed["views_checked"] > 0 and 0 < holed["reachable_share"] <= 1
+    blocked = unseen_audit([(f2, T)], box, cfg, cam, ks, none, np.array([0.0, 0, 1]), 0.5)
+    assert blocked["cells"] == holed["cells"]
+    assert blocked["views_checked"] == 0 and blocked["reachable_share"] == 0.0

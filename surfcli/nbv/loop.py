@@ -29,9 +29,9 @@ from surfcli.nbv.hypotheses import (FrontierHypothesisConfig, Hypothesis, estima
                                     frontier_hypotheses)
 from surfcli.nbv.occlusion import KnownScene, OcclusionConfig, ViewGuard
 from surfcli.nbv.planner import (PlannerConfig, PlanResult, RefineConfig, arm_reach,
-                                 local_candidates, plan_next_view)
+                                 hemisphere_candidates, local_candidates, plan_next_view)
 from surfcli.nbv.scoring import Camera, ScoreConfig, score_poses, visible
-from surfcli.nbv.unknown_space import UnknownSpaceConfig
+from surfcli.nbv.unknown_space import UnknownSpaceConfig, UnseenConfig, unseen_audit
 from surfcli.nbv.voi import (OPTIMAL_DISTANCE_M, OrientedBox, camera_looking_along,
                              first_pose, volume_of_interest)
 
@@ -77,6 +77,10 @@ class NbvConfig:
     occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
     """Occlusion-aware visibility, candidate-view rejection, empty views
     (``surfcli/nbv/occlusion.py``)."""
+    unseen: UnseenConfig = field(default_factory=UnseenConfig)
+    """The end-of-run check of what stayed unseen (``unknown_space.unseen_audit``): a run
+    that leaves more than ``max_volume_cm3`` of the volume unseen is not reported complete
+    (``NbvResult.completeness``)."""
     unknown: UnknownSpaceConfig = field(default_factory=UnknownSpaceConfig)
     """Candidate views from unknown space when Filko's hypotheses give none
     (``surfcli/nbv/unknown_space.py``)."""
@@ -199,6 +203,10 @@ class NbvResult:
     survey_frame: Any = None
     refinement: dict | None = None
     """``refine_in_voi``'s report."""
+    completeness: str = "not checked"
+    """``complete``, or ``incomplete: <what stayed unseen>`` (``NbvConfig.unseen``)."""
+    unseen: dict | None = None
+    """``unknown_space.unseen_audit``'s figures at the end of the run."""
 
     @property
     def views(self) -> int:
@@ -238,6 +246,7 @@ class NbvResult:
                 "seconds": round(self.seconds, 3),
                 "voi": None if self.voi is None else self.voi.to_dict(),
                 "refinement": self.refinement,
+                "completeness": self.completeness, "unseen": self.unseen,
                 "cycles": [{"index": c.index, "classes": c.classes, "dplanes": len(c.dplanes),
                             "hypotheses": len(c.hypotheses), "why_next": c.why,
                             "retired": c.retired, "empty": c.empty,
@@ -313,6 +322,25 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         res.failure, res.failure_kind = failure, kind
         if cfg.refine_in_voi and len(recs) >= 2 and res.voi is not None:
             res.refinement = refine_in_voi(recs, res.voi, cfg)
+        seen = [(r.frame, r.pose) for r in recs if not r.empty]
+        if failure is None and cfg.unseen.enabled and res.voi is not None and seen:
+            known.set_recordings(seen)
+            a = unseen_audit(seen, res.voi, cfg.unknown, cam, known, reach,
+                             rig.base_T_scene[:3, 2], d_rec, cfg.seed)
+            res.unseen = a
+            if a["unseen_depth_mm"] > cfg.unseen.max_unseen_depth_mm:
+                share = a["reachable_share"] or 0.0
+                res.completeness = (
+                    f"incomplete: {a['volume_cm3']:.1f} cm^3 of the volume of interest "
+                    f"unseen ({a['unseen_depth_mm']:.1f} mm over its "
+                    f"{a['opening_cm2']:.0f} cm^2 opening; unknown space beside what the "
+                    f"rays crossed: under a rim, behind a wall, in a tunnel); the candidate "
+                    f"views the arm can take reach {share:.0%} of it, none reaches the "
+                    f"other {1 - share:.0%}")
+                if stop == "complete":
+                    res.stop_reason = res.completeness
+            else:
+                res.completeness = "complete"
         res.base_T_cam = np.stack([r.pose for r in recs]) if recs else np.zeros((0, 4, 4))
         res.seconds = time.perf_counter() - t_start
         return res
@@ -488,13 +516,18 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         # (the same answers as trees over all points)
         r5 = cfg.dplane.overlap_radius_m
         old_tree = near_tree(state.points, P[e_idx], r5)
-        old_edges = np.concatenate([p.edges for p in dplanes]) if dplanes else np.zeros((0, 3))
+        open_planes = dplanes + retired_planes
+        old_edges = np.concatenate([p.edges for p in open_planes]) if open_planes else \
+            np.zeros((0, 3))
         new_tree = near_tree(P[near], old_edges, r5)
         state = cl.classify_points(state, P[near], inside[near], is_edge[near], k, ccfg)
         sec["classify"] = time.perf_counter() - t0
         # -- hypotheses (§5.5) ---------------------------------------------------------------
         t0 = time.perf_counter()
         dplanes = invalidate_old(dplanes, new_tree, cfg.dplane)
+        # a retired DPlane makes no hypothesis, but stays open (the far side of its depth
+        # jump unseen) until Alg. 5 invalidates it: what the stop reports as not seen
+        retired_planes = invalidate_old(retired_planes, new_tree, cfg.dplane)
         new_planes, rejected = find_dplanes(np.column_stack((u[e_idx], v[e_idx])), P[e_idx],
                                             rec.pose[:3, 3], old_tree, k, next_id, cfg.dplane)
         next_id += len(new_planes) + 1
@@ -527,6 +560,14 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         last_inputs = inputs
         hyps = _guarded(hyps, guard)
         _score(hyps, cam, cfg, inputs)
+        if cfg.refine.hemisphere:
+            H = hemisphere_candidates(res.voi.centre, rig.base_T_scene[:3, 2], d_rec, reach,
+                                      cfg.refine)
+            extra = [Hypothesis(T, "hemisphere", 0, res.voi.centre.copy()) for T in H]
+            _score(extra, cam, cfg, inputs)
+            # a view that sees no deficient point is no hypothesis (it would be taken for
+            # its distance term alone)
+            hyps += [h for h in extra if h.n_visible > 0]
         if hyps and cfg.refine.top > 0:
             # denser candidates around the best ones (not only one pose per cluster)
             best = sorted(range(len(hyps)), key=lambda i: -hyps[i].score)[:cfg.refine.top]

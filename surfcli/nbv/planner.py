@@ -198,6 +198,17 @@ class RefineConfig:
     distance_factors: tuple[float, ...] = (0.85, 1.0, 1.15)
     """Distances to the target, as factors of the hypothesis' own (the sensor's working
     range about d_rec)."""
+    hemisphere: bool = False
+    """Also offer every reachable view of a hemisphere about the volume of interest's centre
+    at d_rec (the candidate set the exact oracle of ``nbv/evaluation.py`` chooses from:
+    ``hemisphere_polar_*`` about the scene's up axis, ``hemisphere_azimuths`` per ring,
+    the first reachable of ``hemisphere_rolls`` rolls), scored by Eq. 1 like the
+    hypotheses (``source = "hemisphere"``). Not in the paper; off by default (docs/nbv.md,
+    "Coverage against the oracle")."""
+    hemisphere_polar_step_deg: float = 10.0
+    hemisphere_polar_max_deg: float = 80.0
+    hemisphere_azimuths: int = 24
+    hemisphere_rolls: int = 4
 
 
 def local_candidates(h: Hypothesis, config: RefineConfig | None = None) -> np.ndarray:
@@ -220,3 +231,33 @@ def local_candidates(h: Hypothesis, config: RefineConfig | None = None) -> np.nd
         D = dirs[1:] if abs(f - 1.0) < 1e-12 else dirs
         out.append(camera_looking_along(h.target + f * r * D, -D))
     return np.concatenate(out)
+
+
+def hemisphere_candidates(centre: np.ndarray, up: np.ndarray, distance_m: float,
+                          reach: Reach, config: RefineConfig | None = None) -> np.ndarray:
+    """(k, 4, 4) reachable poses on the hemisphere about ``centre`` (polar angle from the
+    unit ``up``, ``RefineConfig.hemisphere_*``) at ``distance_m``, aimed at it; per
+    direction the first roll about the optical axis that ``reach`` accepts (directions with
+    none are left out)."""
+    c = config or RefineConfig()
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    a, b = _axes_about(up)
+    dirs = [up]
+    for p in np.radians(np.arange(c.hemisphere_polar_step_deg, c.hemisphere_polar_max_deg
+                                  + 1e-9, c.hemisphere_polar_step_deg)):
+        az = np.linspace(0, 2 * np.pi, c.hemisphere_azimuths, endpoint=False)
+        dirs.append(np.cos(p) * up + np.sin(p) * (np.cos(az)[:, None] * a
+                                                  + np.sin(az)[:, None] * b))
+    D = np.vstack(dirs)
+    T = camera_looking_along(np.asarray(centre, float) + distance_m * D, -D)
+    rolls = []
+    for r in range(max(1, c.hemisphere_rolls)):
+        g = 2 * np.pi * r / max(1, c.hemisphere_rolls)
+        Rz = np.eye(4)
+        Rz[:2, :2] = [[np.cos(g), -np.sin(g)], [np.sin(g), np.cos(g)]]
+        rolls.append(T @ Rz)
+    R = np.stack(rolls, axis=1)                       # (directions, rolls, 4, 4)
+    ok, _ = reach.check(R.reshape(-1, 4, 4))
+    ok = np.asarray(ok, bool).reshape(R.shape[:2])
+    first = np.argmax(ok, axis=1)
+    return R[np.arange(len(R)), first][ok.any(axis=1)]

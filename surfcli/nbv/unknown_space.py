@@ -205,9 +205,15 @@ def unknown_gain(base_T_cam: np.ndarray, cells: np.ndarray, cam, known=None,
     """(h,) int: cells (n, 3) base frame inside each pose's frustum whose line of sight
     from the camera centre ``known`` does not block (``KnownScene.occluded``; a hit closer
     than ``end_tolerance_m`` to the cell does not count: the cell's own half-width)."""
+    return unknown_seen(base_T_cam, cells, cam, known, end_tolerance_m, chunk).sum(axis=1)
+
+
+def unknown_seen(base_T_cam: np.ndarray, cells: np.ndarray, cam, known=None,
+                 end_tolerance_m: float = 0.0, chunk: int = 64) -> np.ndarray:
+    """(h, n) bool: which of the cells (n, 3) each pose reaches (``unknown_gain``)."""
     T = np.asarray(base_T_cam, float).reshape(-1, 4, 4)
     cells = np.asarray(cells, float).reshape(-1, 3)
-    out = np.zeros(len(T), np.int64)
+    out = np.zeros((len(T), len(cells)), bool)
     if not len(cells):
         return out
     fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
@@ -223,5 +229,60 @@ def unknown_gain(base_T_cam: np.ndarray, cells: np.ndarray, cam, known=None,
             & (v >= 0) & (v < cam.height)
         if known is not None:
             vis = known.filter_visible(Ts, cells, vis, end_tolerance_m)
-        out[s:s + chunk] = vis.sum(axis=1)
+        out[s:s + chunk] = vis
+    return out
+
+
+@dataclass
+class UnseenConfig:
+    """The check at the end of a run of what the recordings left unseen (``unseen_audit``).
+    Not in the paper: Filko's loop ends when no hypothesis is left, which on a wound whose
+    walls overhang its opening happens after the first view with most of the wall unseen."""
+
+    enabled: bool = True
+    max_unseen_depth_mm: float = 2.0
+    """A run is reported incomplete when the unseen space at the border of the free space
+    in its volume of interest, spread over the volume's opening (its lateral area), is
+    thicker than this: a volume in cm^3 alone would grow with the wound's size. Measured
+    (UR5e + phoxi-m, 3 mm cells, docs/nbv.md "Completeness"): the venous ulcer after its one
+    view 0.24-1.2 cm^3, the undercut wound after its one view ~11 cm^3."""
+
+
+def unseen_audit(frames_and_poses, voi: OrientedBox, config: UnknownSpaceConfig, cam,
+                 known, reach, up: np.ndarray, distance_m: float, seed: int = 0) -> dict:
+    """What the recordings left unseen in the volume of interest, and whether the arm could
+    see it: the map of ``voi`` itself (no lateral margin), its unknown cells beside free
+    space (``VoxelMap.unknown_near_frontier``: space beyond what the rays crossed, e.g. under
+    a rim), and, over the candidate views about its frontier clusters that ``reach``
+    accepts (``candidate_views``), which of those cells any view's lines of sight reach
+    past the known surfaces (``unknown_seen``). JSON-able."""
+    from dataclasses import replace
+
+    c = replace(config, margin_m=0.0)
+    vm = build_map(frames_and_poses, voi, c)
+    cells = vm.unknown_near_frontier()
+    area = 4.0 * float(voi.half_size[0] * voi.half_size[1])
+    vol = len(cells) * c.voxel_m ** 3
+    out = {"voxel_m": c.voxel_m, "cells": int(len(cells)),
+           "volume_cm3": round(vol * 1e6, 3), "opening_cm2": round(area * 1e4, 2),
+           "unseen_depth_mm": round(1000 * vol / max(area, 1e-12), 3), "counts": vm.counts(),
+           "views_checked": 0, "reachable_cells": 0, "reachable_share": None}
+    if not len(cells):
+        return out
+    if len(cells) > c.max_target_cells:
+        rng = np.random.default_rng(seed)
+        cells = cells[np.sort(rng.choice(len(cells), c.max_target_cells, replace=False))]
+    clusters = frontier_clusters(vm, c.clusters)
+    if not clusters:
+        return out
+    T, _ = candidate_views(np.array([x for x, _ in clusters]), up, distance_m, c)
+    ok, _ = reach.check(T)
+    T = T[np.asarray(ok, bool)]
+    out["views_checked"] = int(len(T))
+    if len(T):
+        seen = unknown_seen(T, vm.centres(cells), cam, known).any(axis=0)
+        out["reachable_cells"] = int(round(seen.mean() * out["cells"]))
+        out["reachable_share"] = round(float(seen.mean()), 4)
+    else:
+        out["reachable_share"] = 0.0
     return out

@@ -186,6 +186,7 @@ def run(run, config: Config) -> StageResult:
     result.raise_if_failed()
     return StageResult("nbv", run.path(layout.NBV_SUMMARY), summary, "nbv", [
         ("views", result.views), ("stop", result.stop_reason),
+        ("completeness", result.completeness),
         ("path length", f"{result.path_length_m:.3f} m"),
         ("time", f"{result.seconds:.1f} s"), ("folder", out)], files=files)
 

@@ -324,9 +324,11 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             res.refinement = refine_in_voi(recs, res.voi, cfg)
         seen = [(r.frame, r.pose) for r in recs if not r.empty]
         if failure is None and cfg.unseen.enabled and res.voi is not None and seen:
+            t_a = time.perf_counter()
             known.set_recordings(seen)
             a = unseen_audit(seen, res.voi, cfg.unknown, cam, known, reach,
                              rig.base_T_scene[:3, 2], d_rec, cfg.seed)
+            a["seconds"] = round(time.perf_counter() - t_a, 3)
             res.unseen = a
             if a["unseen_depth_mm"] > cfg.unseen.max_unseen_depth_mm:
                 share = a["reachable_share"] or 0.0

@@ -366,6 +366,7 @@ def _study_case(kind: str, seed: int, robot: str, sensor: str, max_views: int = 
            "stop": res.stop_reason, "exit": 1 if res.failure else 0, "failure": res.failure,
            "min_camera_z_m": float(planned.min()) if len(planned) else None,
            "empty_views": sum(1 for c in res.cycles if getattr(c, "empty", False)),
+           "completeness": res.completeness, "unseen": res.unseen,
            "loop_s": round(wall, 1)}
     if res.failure or not res.cycles:
         return out

@@ -295,3 +295,8 @@ def test_unseen_audit_counts_the_hole_and_what_the_arm_reaches():
     blocked = unseen_audit([(f2, T)], box, cfg, cam, ks, none, np.array([0.0, 0, 1]), 0.5)
     assert blocked["cells"] == holed["cells"]
     assert blocked["views_checked"] == 0 and blocked["reachable_share"] == 0.0
+    # below the reporting depth the views are not checked (a complete run does not need them)
+    quick = unseen_audit([(f2, T)], box, cfg, cam, ks, every, np.array([0.0, 0, 1]), 0.5,
+                         reach_above_mm=1e3)
+    assert quick["cells"] == holed["cells"] and quick["reachable_share"] is None
+    assert quick["views_checked"] == 0

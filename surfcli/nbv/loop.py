@@ -327,7 +327,8 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             t_a = time.perf_counter()
             known.set_recordings(seen)
             a = unseen_audit(seen, res.voi, cfg.unknown, cam, known, reach,
-                             rig.base_T_scene[:3, 2], d_rec, cfg.seed)
+                             rig.base_T_scene[:3, 2], d_rec, cfg.seed,
+                             reach_above_mm=cfg.unseen.max_unseen_depth_mm)
             a["seconds"] = round(time.perf_counter() - t_a, 3)
             res.unseen = a
             if a["unseen_depth_mm"] > cfg.unseen.max_unseen_depth_mm:

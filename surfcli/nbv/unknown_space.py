@@ -249,13 +249,16 @@ class UnseenConfig:
 
 
 def unseen_audit(frames_and_poses, voi: OrientedBox, config: UnknownSpaceConfig, cam,
-                 known, reach, up: np.ndarray, distance_m: float, seed: int = 0) -> dict:
+                 known, reach, up: np.ndarray, distance_m: float, seed: int = 0,
+                 reach_above_mm: float | None = None) -> dict:
     """What the recordings left unseen in the volume of interest, and whether the arm could
     see it: the map of ``voi`` itself (no lateral margin), its unknown cells beside free
     space (``VoxelMap.unknown_near_frontier``: space beyond what the rays crossed, e.g. under
     a rim), and, over the candidate views about its frontier clusters that ``reach``
     accepts (``candidate_views``), which of those cells any view's lines of sight reach
-    past the known surfaces (``unknown_seen``). JSON-able."""
+    past the known surfaces (``unknown_seen``). With ``reach_above_mm`` the reach part runs
+    only when the unseen depth exceeds it (``reachable_share`` None otherwise: the run is
+    complete and the views are not needed). JSON-able."""
     from dataclasses import replace
 
     c = replace(config, margin_m=0.0)
@@ -267,7 +270,8 @@ def unseen_audit(frames_and_poses, voi: OrientedBox, config: UnknownSpaceConfig,
            "volume_cm3": round(vol * 1e6, 3), "opening_cm2": round(area * 1e4, 2),
            "unseen_depth_mm": round(1000 * vol / max(area, 1e-12), 3), "counts": vm.counts(),
            "views_checked": 0, "reachable_cells": 0, "reachable_share": None}
-    if not len(cells):
+    if not len(cells) or (reach_above_mm is not None
+                          and out["unseen_depth_mm"] <= reach_above_mm):
         return out
     if len(cells) > c.max_target_cells:
         rng = np.random.default_rng(seed)

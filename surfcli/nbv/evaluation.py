@@ -239,9 +239,11 @@ def evaluate_nbv(res, scene, base_T_scene: np.ndarray, reach_check, sensor, dist
     Vs = np.stack([S @ c.frame.base_T_cam for c in res.cycles])
     seen_by = views_see(scene, G, N, Vs, sensor, cfg)
     vis_cum = np.logical_or.accumulate(seen_by, axis=0)
-    return {"mean_mm": 1000 * float(d.mean()), "std_mm": 1000 * float(d.std()),
-            "lt_015": float(np.mean(d < 1.5e-4)), "lt_025": float(np.mean(d < 2.5e-4)),
-            "lt_05": float(np.mean(d < 5e-4)), "n_points": int(len(d)),
+    st = ev.error_stats()   # the figures `surfcli eval` reports, not a second count
+    under = st["share_under"]
+    return {"mean_mm": 1000 * st["mean_m"], "std_mm": 1000 * st["std_m"],
+            "lt_015": under["0.15mm"], "lt_025": under["0.25mm"],
+            "lt_05": under["0.5mm"], "n_points": int(len(d)),
             "alignment_shift_mm": 1000 * float(np.linalg.norm(A[:3, 3])),
             "coverage_dense_all": share(dense, allm),
             "coverage_dense_reachable": share(dense, rv),

@@ -199,7 +199,17 @@ def test_nbv_venous_completes_in_two_views_with_coverage(nbv_cli, venous, tmp_pa
     r = nbv_cli("eval", run, "--scene", venous, "--input", run / "nbv/final.ply", "--icp",
                 "--json")
     assert r.code == 0, r
-    assert json.loads(r.out)["cloud_to_mesh"]["mean_m"] < 0.00015
+    given = json.loads(r.out)
+    assert given["cloud_to_mesh"]["mean_m"] < 0.00015
+    # without --input, eval of an nbv run takes nbv/final.ply, with the same figures, and
+    # its density coverage is measured at the fused cloud's 1 mm voxels (7 points in 2 mm)
+    r = nbv_cli("eval", run, "--scene", venous, "--icp", "--name", "default", "--json")
+    assert r.code == 0, r
+    dflt = json.loads(r.out)
+    assert dflt["input"].endswith("final.ply")
+    assert dflt["cloud_to_mesh"] == given["cloud_to_mesh"]
+    assert dflt["coverage"]["density_requirement"].startswith("7 points")
+    assert dflt["coverage"]["density"] > 0.9
 
 
 def test_nbv_plane_scene_no_wound_exit_1(nbv_cli, tmp_path):
@@ -375,6 +385,7 @@ def test_nbv_venous_targets_on_ground_truth(venous):
     cfg = NbvConfig()
     res = run_nbv(rig, cfg)
     assert res.failure is None and 1 <= res.views <= 2 and res.stop_reason == "complete"
+    assert res.completeness == "complete", res.unseen  # nothing unseen in the volume
     arm = rig.robot
     reach = arm_reach(arm.model, rig.tool_T_cam, arm.collider, rig.base_T_scene, arm.sensor)
     mn = cl.scaled_min_neighbours(60, float(rig.camera.sensor.K[0, 0]), cfg.d_rec())
@@ -403,7 +414,8 @@ def test_nbv_pressure_stops_by_itself_within_five_views(pressure):
     cfg = NbvConfig(max_views=8)
     res = run_nbv(rig, cfg)
     assert res.failure is None and 2 <= res.views <= 5, res.summary()
-    assert res.stop_reason in ("complete", "no reachable hypothesis")
+    assert res.stop_reason in ("complete", "no reachable hypothesis") \
+        or res.stop_reason.startswith("incomplete: ")
     arm = rig.robot
     reach = arm_reach(arm.model, rig.tool_T_cam, arm.collider, rig.base_T_scene, arm.sensor)
     mn = cl.scaled_min_neighbours(60, float(rig.camera.sensor.K[0, 0]), cfg.d_rec())

@@ -7,6 +7,7 @@ import click
 from surfcli.cli.options import field_option, json_option, print_result
 from surfcli.robot.models import ROBOTS
 from surfcli.rus.cem import CEMConfig
+from surfcli.rus.gain import GainConfig
 from surfcli.rus.optimize import OPTIMIZERS, OptimizeConfig as O
 from surfcli.rus.optimizer_bo import BOConfig
 from surfcli.stages.optimize import RIGS, Config
@@ -38,23 +39,33 @@ from surfcli.stages.optimize import RIGS, Config
 @field_option(O, "step_m", "--step", type=float)
 @field_option(O, "workers", "--workers", type=int,
               help="Parallel processes for the agents (1 on the hardware rig: one arm).")
+@field_option(GainConfig, "resweeps", "--resweeps", type=int,
+              help="Fresh-noise sweeps of the chosen trajectory and of the best constant "
+                   "height each, for the gain and its 95 % interval (0: skip; sim rig).")
+@field_option(GainConfig, "grid", "--gain-grid", type=int,
+              help="Extra constant heights over the range swept once each as candidates "
+                   "for the best constant (besides the chosen trajectory's mean height).")
 @field_option(Config, "execute", "--execute", is_flag=True)
 @json_option
 def optimize(run_dir, rig, scene, replay_from, optimizer, robot, rig_file, seed, n_epochs,
              n_agents, n_best, budget, height_range_m, constant_heights_m, step_m, workers,
-             execute, as_json) -> None:
+             resweeps, grid, execute, as_json) -> None:
     """Optimise the sweep's height profile (Eq. 6) by scan → composite → cluster → score.
 
     Reads RUN_DIR/localize/localize.json (run 'surfcli localize' first). Writes
     RUN_DIR/optimize/: history.csv (one row per agent), best.json (surfcli/trajectory@1:
     the best trajectory, poses in the robot base and scene frames; `surfcli capture
-    --trajectory` records it), optimize.json (summary),
-    optimize.png (score per epoch, Fig. 9a) and reconstructions.png (Fig. 10).
+    --trajectory` records it), optimize.json (summary, with the gain over the best constant
+    height and its 95 % interval from fresh-noise re-sweeps, and CEM's last-vs-first round
+    check), recommended.json (best.json's trajectory, or the constant sweep that is as good
+    within the noise), optimize.png (score per epoch, Fig. 9a) and reconstructions.png
+    (Fig. 10).
 
     \b
     Examples:
       surfcli optimize runs/a --scene scenes/leg
       surfcli optimize runs/a --scene scenes/leg --optimizer bo --json | jq .best.score
+      surfcli optimize runs/a --scene scenes/leg --resweeps 8 --json | jq .gain_over_constant
       surfcli optimize runs/a --scene scenes/cyl --optimizer constant --robot free
       surfcli optimize runs/b --rig hardware --rig-file rig.json     # dry run, sends nothing
       surfcli optimize runs/b --rig hardware --rig-file rig.json --execute
@@ -71,6 +82,7 @@ def optimize(run_dir, rig, scene, replay_from, optimizer, robot, rig_file, seed,
     opt = O(optimizer=optimizer, seed=seed, robot=robot, workers=workers, step_m=step_m,
             cem=CEMConfig(n_agents=n_agents, n_best=n_best, n_epochs=n_epochs),
             bo=BOConfig(budget=budget, batch=max(1, workers)),
+            gain=GainConfig(resweeps=resweeps, grid=grid),
             constant_heights_m=_floats(constant_heights_m, "--heights"),
             height_range_m=_floats(height_range_m, "--height-range", 2))
     result = stage.run(RunDir(run_dir), Config(rig=rig, scene=scene, replay_from=replay_from,

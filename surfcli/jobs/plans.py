@@ -28,6 +28,7 @@ TOP_POSE = (0.0, 0.0, 0.55)
 # CEM settings: the paper's (§III-G: 10 agents, 3 best, 7 epochs) and a demonstration setting.
 CEM_PAPER = {"epochs": 7, "agents": 10, "best": 3}
 CEM_QUICK = {"epochs": 2, "agents": 4, "best": 2}
+GAIN_QUICK = {"resweeps": 2, "grid": 0}
 
 
 @dataclass
@@ -110,7 +111,10 @@ def build_steps(opts: ScanOptions) -> list[Step]:
                 "rig": opts.rig, "scene": scene, **_rig(opts),
                 "optimize": {"seed": seed, "step_m": opts.step_m,
                              "cem": {"n_epochs": cem["epochs"], "n_agents": cem["agents"],
-                                     "n_best": cem["best"]}}},
+                                     "n_best": cem["best"]},
+                             # the gain check's re-sweeps (rus/gain.py); quick: 1 candidate
+                             # constant (the chosen mean height) + 2 x 2 fresh sweeps
+                             **({"gain": GAIN_QUICK} if opts.quick else {})}},
                  title=f"optimise the sweep (CEM {cem['epochs']}x{cem['agents']})"),
             Step("sweep", "capture", {
                 "scene": scene, "trajectory": f"{RUN}/{layout.OPTIMIZE_BEST}", "name": "final",

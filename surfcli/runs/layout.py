@@ -123,3 +123,8 @@ def capture(name: str, file: str | None = None) -> str:
 def result(stage_dir: str, name: str, ext: str = "json") -> str:
     """A named result of a stage that keeps one file per name: ``score/<name>.json``."""
     return f"{stage_dir}/{name}.{ext}"
+
+# -- optimize: the recommendation after the gain check (rus/gain.py) --
+OPTIMIZE_RECOMMENDED = "optimize/recommended.json"
+"""The trajectory ``optimize`` recommends: best.json's, or the constant sweep that is as good
+within the noise (``surfcli/trajectory@1``, replayable by ``capture --trajectory``)."""

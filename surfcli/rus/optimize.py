@@ -33,6 +33,7 @@ import numpy as np
 
 from surfcli.errors import InputError, NoAnswerError, SafetyError, UnreachableError
 from surfcli.rus.cem import CEM, CEMConfig
+from surfcli.rus.gain import GainConfig
 from surfcli.rus.localize import LocalizeConfig
 from surfcli.rus.optimizer_bo import BayesOpt, BOConfig, ConstantGrid
 from surfcli.rus.sweep_trajectory import PAPER_HEIGHT_RANGE_M, SweepPlan, plan_sweep
@@ -57,6 +58,9 @@ class OptimizeConfig:
     """CEM settings (N_agents 10, N_best 3, N_epochs 7; §III-G)."""
     bo: BOConfig = field(default_factory=BOConfig)
     """Bayesian optimisation settings."""
+    gain: GainConfig = field(default_factory=GainConfig)
+    """The re-sweeps after the loop that measure the gain over the best constant height and
+    its interval (``rus.gain``; simulated rig only)."""
     constant_heights_m: tuple[float, ...] | None = None
     """``constant``: heights to sweep; default every 1 cm over the range."""
     height_range_m: tuple[float, float] | None = None
@@ -129,6 +133,9 @@ class SweepTask:
     """Subject hull of the initial ``localize`` (x, y in the frames' base frame, counter-
     clockwise); with ``crop_margin_m`` it limits the per-sweep clustering (OptimizeConfig)."""
     crop_margin_m: float | None = None
+    sensor_off: tuple[str, ...] = ()
+    """Height-dependent sensor effects switched off (``rig.sim.sensors.ABLATIONS``; the
+    ablation study, docs/sensors.md); empty: the sensor model as it is."""
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
     """How the composite is clustered to its subject (RUS §III-E "clustered again"): the
     run's own localize settings (``config/localize.json``), so that a ``localize --voxel``
@@ -171,7 +178,13 @@ def _rig(task: SweepTask, seed: int):
     key = ("scene", task.scene_dir)
     if key not in _CACHE:
         _CACHE[key] = load_scene(task.scene_dir)
-    return build_sim(CaptureConfig(sensor=task.sensor, seed=seed), scene=_CACHE[key])[0]
+    over = {}
+    if task.sensor_off:
+        from surfcli.rig.sim.sensors import ablation_overrides
+
+        over = ablation_overrides(task.sensor_off)
+    return build_sim(CaptureConfig(sensor=task.sensor, seed=seed, sensor_overrides=over),
+                     scene=_CACHE[key])[0]
 
 
 def in_hull_xy(xy: np.ndarray, hull: np.ndarray, margin_m: float) -> np.ndarray:
@@ -203,7 +216,12 @@ def process_frames(frames, task: SweepTask) -> tuple[Any, np.ndarray, dict[str, 
     from surfcli.rus.evaluation_score import score_cloud
     from surfcli.rus.subject_cluster import subject_mask
 
-    sensor = get_sensor(task.sensor)  # depths outside its working range are not measurements
+    over = {}
+    if task.sensor_off:
+        from surfcli.rig.sim.sensors import ablation_overrides
+
+        over = ablation_overrides(task.sensor_off)
+    sensor = get_sensor(task.sensor, **over)  # depths outside its working range: no data
     cloud, _ = compose_frames(frames, CompositeConfig(
         voxel_size_m=task.voxel_size_m, pixel_stride=task.pixel_stride,
         min_depth_m=sensor.min_range, max_depth_m=sensor.max_range, cluster=False))

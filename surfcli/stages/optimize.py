@@ -180,6 +180,7 @@ def run(run, config: Config) -> StageResult:
                     rec.output(hist)
         from surfcli.report.optimize_figure import write_reconstructions, write_score_curve
 
+        gain, convergence = gain_check(rig_name, task, cfg, reacher, result)
         plan = result.best_plan
         best_body = {"frame": "base", "units": "m", "robot": cfg.robot,
                      "height_reference": "camera optical centre above the subject's highest "
@@ -190,7 +191,13 @@ def run(run, config: Config) -> StageResult:
                      "poses": [{"index": i, "planned_base_T_cam": reacher.base_T_scene @ T,
                                 "scene_T_cam": T} for i, T in enumerate(plan.scene_T_cam)]}
         summary = result.summary()
+        summary.update(gain_over_constant=gain.to_dict(), convergence=convergence)
+        rec_body = best_body if not gain.recommend_constant else \
+            recommended_constant_body(best_body, task, reacher, gain.constant_height_m)
         files = [write_json(run.path(layout.OPTIMIZE_BEST), "trajectory", 1, best_body),
+                 write_json(run.path(layout.OPTIMIZE_RECOMMENDED), "trajectory", 1,
+                            {**rec_body, "recommended": gain.to_dict()["recommend"],
+                             "why": gain.message()}),
                  write_json(run.path(layout.OPTIMIZE_JSON), "optimize", 1,
                             {**summary, "config": body_cfg}),
                  write_score_curve(result, run.path(layout.OPTIMIZE_FIGURE)),
@@ -199,7 +206,8 @@ def run(run, config: Config) -> StageResult:
         for f in files:
             rec.output(f)
         rec.results.update({"best_score": result.best["score"], "sweeps": result.sweeps,
-                            "robot_minutes": result.robot_minutes})
+                            "robot_minutes": result.robot_minutes,
+                            "recommended": gain.to_dict()["recommend"]})
         if hw is not None:
             rec.results["captures"] = [c.name for c in hw.captures]
     b = summary["best"]
@@ -207,7 +215,10 @@ def run(run, config: Config) -> StageResult:
             ("best score", f"{b['score']:.4f} (round {b['round']}, agent {b['agent']})"),
             ("metrics 1/2/3", f"{b['metric1']:.3f} / {b['metric2']:.3f} / {b['metric3']:.3f}"),
             ("best heights", f"{b['height_min_m']:.3f}-{b['height_max_m']:.3f} m above the top"),
-            ("converged (§IV-B)", summary["converged_at_epoch"]), ("folder", out)]
+            ("converged (§IV-B)", summary["converged_at_epoch"])]
+    rows += gain_rows(gain, convergence) + [("folder", out)]
+    if gain.recommend_constant:
+        console.warn(gain.message())
     return StageResult("optimize", run.path(layout.OPTIMIZE_BEST),
                        {**summary, "files": {run.rel(f): str(f) for f in files + [hist]}},
                        f"optimize ({optimizer})", rows, files=files + [hist])
@@ -319,3 +330,70 @@ def _patient_surface(run, loc_base_T_scene, hw_base_T_scene):
     T = np.asarray(hw_base_T_scene, float) @ np.linalg.inv(loc_base_T_scene)
     return pts @ T[:3, :3].T + T[:3, 3]
 
+
+
+def gain_check(rig_name: str, task, cfg, reacher, result):
+    """The optimised sweep's gain over the best constant height (``rus.gain.honest_gain``;
+    simulated rig only: a replayed sweep reuses the recorded frames, so it has no fresh noise,
+    and on the hardware rig every re-sweep is robot time) and, for CEM, the convergence check
+    (last round's mean against the first's). Returns (GainReport, dict or None)."""
+    from surfcli import console
+    from surfcli.rus.gain import GainReport, convergence_check, honest_gain, simulated_sweep
+    from surfcli.rus.sweep_trajectory import plan_sweep
+
+    conv = (convergence_check(result.rows, cfg.gain.level) if cfg.optimizer == "cem"
+            else None)
+    if rig_name != "sim":
+        why = ("a replayed sweep reuses the recorded frames (no fresh noise)" if
+               rig_name == "replay" else "re-sweeps on the hardware rig are robot time")
+        return GainReport("not_measured", why, level=cfg.gain.level), conv
+    b = result.best
+    if cfg.gain.resweeps and cfg.optimizer != "constant":
+        console.info(f"optimize: sweeping the chosen trajectory and the best constant height "
+                     f"again on {cfg.gain.resweeps} fresh noise seeds each")
+
+    def reachable(c):
+        return reacher.check(plan_sweep(c, task.start_xy, task.end_xy, task.z_ref_m,
+                                        task.step_m, task.height_range_m).scene_T_cam)[0]
+
+    sweep, close = simulated_sweep(task, cfg)
+    try:
+        rep = honest_gain(result.rows, result.best_plan.coeffs, b["h_mean"],
+                          task.height_range_m, cfg.seed, cfg.gain, sweep, reachable,
+                          cfg.optimizer)
+    finally:
+        close()
+    return rep, conv
+
+
+def recommended_constant_body(best_body: dict, task, reacher, height_m: float) -> dict:
+    """best.json's body for the constant sweep at ``height_m`` (the recommendation when the
+    optimised sweep gains nothing measurable over it)."""
+    from surfcli.rus.sweep_trajectory import constant_coeffs, plan_sweep
+
+    plan = plan_sweep(constant_coeffs(height_m), task.start_xy, task.end_xy, task.z_ref_m,
+                      task.step_m, task.height_range_m)
+    return {**best_body, "coeffs": plan.coeffs, "score": None, "heights_m": plan.heights_m,
+            "poses": [{"index": i, "planned_base_T_cam": reacher.base_T_scene @ T,
+                       "scene_T_cam": T} for i, T in enumerate(plan.scene_T_cam)]}
+
+
+def gain_rows(gain, convergence) -> list[tuple[str, object]]:
+    """The summary table's rows of the gain and convergence checks."""
+    rows: list[tuple[str, object]] = []
+    if gain.gain is not None and gain.verdict != "not_measured":
+        g = gain.gain
+        rows.append((f"gain vs constant {gain.constant_height_m:.3f} m",
+                     f"{g.mean:+.4f} [{g.lo:+.4f}, {g.hi:+.4f}] ({gain.level:.0%}, {g.n} "
+                     f"paired fresh sweeps, {gain.sweeps} extra sweeps)"))
+        rows.append(("recommended", "the optimised sweep (best.json)" if gain.verdict ==
+                     "optimised" else f"constant sweep at {gain.constant_height_m:.3f} m "
+                     "(recommended.json): as good within the noise"))
+    else:
+        rows.append(("gain vs constant", f"not measured ({gain.reason})"))
+    if convergence is not None:
+        d = convergence["last_minus_first"]
+        rows.append(("last - first round mean", f"{d['mean']:+.4f} [{d['lo']:+.4f}, "
+                     f"{d['hi']:+.4f}]" + ("" if convergence["moved"] else
+                                           " (the search did not measurably improve)")))
+    return rows

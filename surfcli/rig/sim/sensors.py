@@ -775,3 +775,36 @@ class SimCamera:
 
     def describe(self) -> dict[str, Any]:
         return {"backend": "sim", "seed": self.seed, **self.sensor.describe()}
+
+
+#: Switches that turn off one height-dependent effect of a triangulation sensor each
+#: (``docs/sensors.md``, "Which effects make the sweep height matter"): parameter overrides,
+#: so the defaults (no switch) are the model as it is. Effects that are geometry rather than
+#: a sensor parameter (the footprint of the field of view, the curvature seen at a height,
+#: occlusion from the reference camera itself) have no switch: the ray cast is them.
+ABLATIONS: dict[str, dict[str, Any]] = {
+    # the matcher's disparity search range sets MinZ (Intel: f B / 126 = 0.177 m)
+    "min_range": {"max_disparity_px": None, "min_range_m": 0.0},
+    # depth RMS = z^2 sigma_d / (f B): no disparity noise and no 1/32 px quantisation
+    "depth_noise": {"disparity_sigma_px": 0.0, "disparity_step_px": 0.0},
+    # dropout rising from 65 to 80 deg incidence: pushed to 90 deg (never)
+    "grazing_dropout": {"grazing_start_deg": 89.9, "grazing_max_deg": 90.0},
+    # the right imager must see the point (stereo occlusion in folds): not tested
+    "occlusion": {"shadow_mode": "none"},
+    # mixed depths at discontinuities
+    "flying_pixels": {"flying_pixel_rate": 0.0},
+}
+
+
+def ablation_overrides(off: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """The sensor parameter overrides that switch off the effects named in ``off``
+    (``ABLATIONS``; ``"all"`` for every one)."""
+    names = list(ABLATIONS) if "all" in off else list(off)
+    unknown = sorted(set(names) - set(ABLATIONS))
+    if unknown:
+        raise InputError(f"unknown sensor effect(s) {', '.join(unknown)}",
+                         hint="valid: " + ", ".join([*ABLATIONS, "all"]))
+    out: dict[str, Any] = {}
+    for n in names:
+        out.update(ABLATIONS[n])
+    return out

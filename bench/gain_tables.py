@@ -1,0 +1,158 @@
+"""Tables of ``bench_optimize_gain.py``'s studies from its JSON files (markdown on stdout).
+
+``python bench/gain_tables.py gain|table1|ablation OUT``. Intervals are 95 % Student t:
+per run over the paired fresh seeds, per shape over the runs' means (one value per seed).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from surfcli.rus.gain import paired_gain, t_interval  # noqa: E402
+
+METHODS = ("c265", "const", "bo", "cem")
+LABEL = {"c265": "26.5 cm", "const": "best constant", "bo": "BO 20", "cem": "CEM"}
+
+
+def _ci(iv, digits=4):
+    if iv.n < 2:
+        return f"{iv.mean:+.{digits}f} (n={iv.n})"
+    return f"{iv.mean:+.{digits}f} [{iv.lo:+.{digits}f}, {iv.hi:+.{digits}f}]"
+
+
+def _vals(doc, key):
+    return np.array([r.get(key) if r.get(key) is not None else np.nan for r in doc["fresh"]],
+                    float)
+
+
+def gain(out: Path) -> None:
+    docs = {}
+    for f in out.glob("gain_*.json"):
+        d = json.loads(f.read_text())
+        docs[(d["shape"], d["seed"], d["method"])] = d
+    shapes = sorted({k[0] for k in docs}, key=["leg", "adult", "cyl45", "cyl55",
+                                               "cyl80"].index)
+    print("### Per run: fresh-noise mean score (F-score, vessel coverage) and gain over "
+          "26.5 cm [95 % CI, paired over the fresh seeds]\n")
+    print("| shape | seed | method | sweeps | heights (m) | score | F-score | coverage | "
+          "gain over 26.5 cm | CEM last - first round |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    per_shape = defaultdict(lambda: defaultdict(dict))
+    for shape in shapes:
+        for seed in sorted({k[1] for k in docs if k[0] == shape}):
+            base = docs.get((shape, seed, "c265"))
+            for m in METHODS:
+                d = docs.get((shape, seed, m))
+                if d is None:
+                    continue
+                s, fs, cv = _vals(d, "score"), _vals(d, "fscore"), _vals(d, "coverage")
+                g = paired_gain(s, _vals(base, "score")) if base and m != "c265" else None
+                gf = paired_gain(fs, _vals(base, "fscore")) if base and m != "c265" else None
+                per_shape[shape][m][seed] = (np.nanmean(s), np.nanmean(fs), np.nanmean(cv),
+                                             g.mean if g else 0.0, gf.mean if gf else 0.0)
+                hs = d.get("heights") or [d["coeffs"][0]] * 3
+                conv = d.get("convergence")
+                cs = _ci(_conv(conv)) if conv else ""
+                print(f"| {shape} | {seed} | {LABEL[m]} | {d.get('sweeps', 0)} | "
+                      f"{hs[0]:.3f}-{hs[-1]:.3f} | {np.nanmean(s):.4f} | {np.nanmean(fs):.4f} | "
+                      + (f"{np.nanmean(cv):.3f}" if np.isfinite(cv).any() else "-")
+                      + f" | {_ci(g) if g else '-'} | {cs} |")
+    print("\n### Per shape: mean over seeds of each method's gain over 26.5 cm [95 % CI over "
+          "the seeds], and the share of CEM's gain it recovers\n")
+    print("| shape | method | seeds | score gain | F-score gain | coverage | share of CEM's "
+          "score gain |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for shape in shapes:
+        cem = per_shape[shape].get("cem", {})
+        for m in METHODS:
+            runs = per_shape[shape].get(m, {})
+            if not runs:
+                continue
+            v = np.array(list(runs.values()))
+            gs, gf = t_interval(v[:, 3]), t_interval(v[:, 4])
+            common = sorted(set(runs) & set(cem))
+            share = "-"
+            if m != "c265" and common:
+                num = np.mean([runs[k][3] for k in common])
+                den = np.mean([cem[k][3] for k in common])
+                share = f"{num / den * 100:.0f} % (seeds {','.join(map(str, common))}; CEM " \
+                        f"gain {den:+.4f})" if abs(den) > 1e-9 else "-"
+            cov = f"{np.nanmean(v[:, 2]):.3f}" if np.isfinite(v[:, 2]).any() else "-"
+            print(f"| {shape} | {LABEL[m]} | {len(v)} | {_ci(gs) if m != 'c265' else '0'} | "
+                  f"{_ci(gf) if m != 'c265' else '0'} | {cov} | {share} |")
+
+
+def _conv(conv):
+    from surfcli.rus.gain import Interval
+
+    d = conv["last_minus_first"]
+    return Interval(d["mean"], d["lo"], d["hi"], d["n"], d["sd"], d["method"])
+
+
+def table1(out: Path) -> None:
+    by = defaultdict(list)
+    heights = None
+    for f in sorted(out.glob("table1_*.json")):
+        d = json.loads(f.read_text())
+        heights = d["heights"]
+        by[d["radius"]].append([np.nan if s is None else s for s in d["scores"]])
+    print("| radius (cm) | noise samples | best height (cm) | score there [95 % CI] | "
+          "score at 26.5 cm [95 % CI] | best minus 26.5 cm, paired [95 % CI] | heights whose "
+          "CI overlaps the best's |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for r in sorted(by):
+        S = np.array(by[r])  # (samples, heights)
+        ivs = [t_interval(S[:, k]) for k in range(S.shape[1])]
+        kb = int(np.nanargmax([iv.mean for iv in ivs]))
+        k265 = heights.index(0.265)
+        d = paired_gain(S[:, kb], S[:, k265])
+        near = [f"{heights[k] * 100:g}" for k, iv in enumerate(ivs)
+                if k != kb and iv.hi >= ivs[kb].lo]
+        print(f"| {r * 100:g} | {S.shape[0]} | {heights[kb] * 100:g} | {ivs[kb].mean:.4f} "
+              f"[{ivs[kb].lo:.4f}, {ivs[kb].hi:.4f}] | {ivs[k265].mean:.4f} "
+              f"[{ivs[k265].lo:.4f}, {ivs[k265].hi:.4f}] | {_ci(d)} | {', '.join(near)} |")
+    print("\nMean score per height (cm):\n")
+    print("| radius | " + " | ".join(f"{h * 100:g}" for h in heights) + " |")
+    print("| --- " * (len(heights) + 1) + "|")
+    for r in sorted(by):
+        S = np.array(by[r])
+        print(f"| {r * 100:g} | " + " | ".join(f"{np.nanmean(S[:, k]):.3f}"
+                                              for k in range(S.shape[1])) + " |")
+
+
+def ablation(out: Path) -> None:
+    by = defaultdict(list)
+    heights = None
+    for f in sorted(out.glob("ablation_*.json")):
+        d = json.loads(f.read_text())
+        heights = d["heights"]
+        by[d["off"]].append([np.nan if s is None else s for s in d["scores"]])
+    order = ["none", "min_range", "depth_noise", "grazing_dropout", "occlusion",
+             "flying_pixels", "all"]
+    print("| switched off | samples | " + " | ".join(f"{h * 100:g} cm" for h in heights)
+          + " | best (cm) | range over 18-34 cm |")
+    print("| --- " * (len(heights) + 4) + "|")
+    for name in [o for o in order if o in by]:
+        S = np.array(by[name])
+        m = np.nanmean(S, axis=0)
+        ok = [k for k, h in enumerate(heights) if 0.18 <= h <= 0.34 and np.isfinite(m[k])]
+        rng = np.nanmax(m[ok]) - np.nanmin(m[ok]) if ok else np.nan
+        kb = int(np.nanargmax(np.where(np.isfinite(m), m, -1)))
+        cells = []
+        for k in range(len(heights)):
+            iv = t_interval(S[:, k])
+            cells.append("-" if not np.isfinite(iv.mean) else
+                         f"{iv.mean:.3f}" + (f" ±{(iv.hi - iv.lo) / 2:.3f}" if iv.n > 1 else ""))
+        print(f"| {name} | {S.shape[0]} | " + " | ".join(cells) +
+              f" | {heights[kb] * 100:g} | {rng:.3f} |")
+
+
+if __name__ == "__main__":
+    {"gain": gain, "table1": table1, "ablation": ablation}[sys.argv[1]](Path(sys.argv[2]))

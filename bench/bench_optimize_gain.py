@@ -190,7 +190,8 @@ def study_table1(out: Path, pool: Pool) -> None:
     step = float(os.environ.get("T1_STEP", 0.02))
     heights = tuple(np.round(np.arange(0.17, 0.351, 0.02), 3)) + (0.265,)
     root = Path(tempfile.mkdtemp(prefix="t1-"))
-    for seed in range(n):
+    order = range(n) if os.environ.get("T1_ORDER") != "reverse" else range(n - 1, -1, -1)
+    for seed in order:  # a second process with T1_ORDER=reverse shares the work
         for r in (0.045, 0.055, 0.08):
             f = out / f"table1_r{r}_s{seed}.json"
             if f.exists():

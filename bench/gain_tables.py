@@ -118,6 +118,18 @@ def table1(out: Path) -> None:
         print(f"| {r * 100:g} | {S.shape[0]} | {heights[kb] * 100:g} | {ivs[kb].mean:.4f} "
               f"[{ivs[kb].lo:.4f}, {ivs[kb].hi:.4f}] | {ivs[k265].mean:.4f} "
               f"[{ivs[k265].lo:.4f}, {ivs[k265].hi:.4f}] | {_ci(d)} | {', '.join(near)} |")
+    print("\nBest height chosen on separate noise (samples 0-1), its gain over 26.5 cm on "
+          "the others (paired by sample) [95 % CI]:\n")
+    print("| radius (cm) | chosen on samples 0-1 (cm) | evaluated on | gain over 26.5 cm |")
+    print("| --- | --- | --- | --- |")
+    for r in sorted(by):
+        S = np.array(by[r])
+        if len(S) < 4:
+            continue
+        kb = int(np.nanargmax(np.nanmean(S[:2], axis=0)))
+        k265 = heights.index(0.265)
+        d = paired_gain(S[2:, kb], S[2:, k265])
+        print(f"| {r * 100:g} | {heights[kb] * 100:g} | {len(S) - 2} samples | {_ci(d)} |")
     print("\nMean score per height (cm):\n")
     print("| radius | " + " | ".join(f"{h * 100:g}" for h in heights) + " |")
     print("| --- " * (len(heights) + 1) + "|")

@@ -28,7 +28,10 @@ TOP_POSE = (0.0, 0.0, 0.55)
 # CEM settings: the paper's (§III-G: 10 agents, 3 best, 7 epochs) and a demonstration setting.
 CEM_PAPER = {"epochs": 7, "agents": 10, "best": 3}
 CEM_QUICK = {"epochs": 2, "agents": 4, "best": 2}
-GAIN_QUICK = {"resweeps": 2, "grid": 0}
+# The quick scan does not measure the gain over a constant: with 2 re-sweeps (the most a
+# demonstration affords) a t interval on 1 degree of freedom is about +-0.3 wide and always
+# "recommends" the constant, at +60 % of the step's sweeps. Its report says "not measured".
+GAIN_QUICK = {"resweeps": 0}
 
 
 @dataclass
@@ -112,8 +115,7 @@ def build_steps(opts: ScanOptions) -> list[Step]:
                 "optimize": {"seed": seed, "step_m": opts.step_m,
                              "cem": {"n_epochs": cem["epochs"], "n_agents": cem["agents"],
                                      "n_best": cem["best"]},
-                             # the gain check's re-sweeps (rus/gain.py); quick: 1 candidate
-                             # constant (the chosen mean height) + 2 x 2 fresh sweeps
+                             # the gain check's re-sweeps (rus/gain.py); quick: none
                              **({"gain": GAIN_QUICK} if opts.quick else {})}},
                  title=f"optimise the sweep (CEM {cem['epochs']}x{cem['agents']})"),
             Step("sweep", "capture", {

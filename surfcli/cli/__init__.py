@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "optimize": ("surfcli.cli.optimize", "optimize", "Optimise the sweep height profile with CEM (RUS §III-G)."),
     "usplan": ("surfcli.cli.usplan", "usplan", "Plan the ultrasound probe trajectory (RUS §III-H)."),
     "nbv": ("surfcli.cli.nbv", "nbv", "Record a wound by next-best-view planning (Filko et al.)."),
+    "measure": ("surfcli.cli.measure", "measure", "Wound measurements (area, depth, volume, tissue) and their change between visits."),
     "scan": ("surfcli.cli.scan", "scan", "Run the whole job (rus or wound) for the bedside."),
     "report": ("surfcli.cli.report", "report", "Write report.html for a run directory."),
     "batch": ("surfcli.cli.batch", "batch", "Run a manifest of tasks (scans, studies) on Dask, one run directory each."),

@@ -21,6 +21,7 @@ STAGES: dict[str, str] = {
     "optimize": "surfcli.stages.optimize",
     "usplan": "surfcli.stages.usplan",
     "nbv": "surfcli.stages.nbv",
+    "measure": "surfcli.stages.measure",
     "report": "surfcli.stages.report",
     "phantom": "surfcli.stages.phantom",
     "import": "surfcli.stages.import_",

@@ -1,0 +1,494 @@
+"""``measure_wound``: the measures wound care charts, from a recorded (coloured) cloud.
+
+Steps (docs/measure.md gives each definition and its clinical convention):
+
+1. wound points: the tissue colour classes (``tissue.py``), a per-point wound flag, or the
+   user's rim; the largest connected patch is the wound;
+2. frame: the best-fit plane of the skin 5-15 mm around it, normal out of the body
+   (``PlanFrame``); plan view along the normal (``plan_grid``);
+3. rim: the wound region's boundary in the plan view (``rim.py``), lifted onto the skin model;
+4. skin model: the intact skin interpolated over the wound by a thin-plate spline (scipy
+   ``RBFInterpolator``, degree-1 polynomial, smoothed) fitted to the plan-view heights of the
+   periwound ring ``ring_inner_mm``..``ring_outer_mm`` outside the rim;
+5. depth map = skin model - recorded surface, inside the rim; volume its integral; bed area
+   the recorded surface's area inside the rim; undermining from wound points the plan view
+   does not see (under the skin beyond the rim, seen by an oblique view).
+
+Uncertainties (1 sigma-like, stated so that a repeat recording's change stays within them):
+``sigma_h`` is the skin model's RMS residual on periwound pixels it was not fitted to (sensor
+noise plus model misfit), ``dr`` the rim's position uncertainty (``rim_sigma_spacing`` times
+the point spacing: the colour boundary lies between two samples), and the unseen share of the
+bed is counted against each area and volume.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from surfcli.errors import NoAnswerError
+from surfcli.nbv.detection import ColorDetectorConfig
+
+
+@dataclass
+class MeasureConfig:
+    """How ``measure`` finds the rim and models the skin (docs/measure.md)."""
+
+    pixel_mm: float | None = None
+    """Plan-view pixel, mm (default: half the cloud's median point spacing, at least 0.25)."""
+    ring_inner_mm: float = 5.0
+    """The periwound ring the skin model is fitted to starts this far outside the rim (the
+    rim's rounded edge and erythema are left out)."""
+    ring_outer_mm: float = 15.0
+    """... and ends this far outside it (close enough that the skin's curvature is the
+    wound's; the paper is silent, this is the choice)."""
+    tps_points: int = 1500
+    """Ring pixels the thin-plate spline is fitted to (a seeded sample; the rest check it)."""
+    tps_smoothing: float = 1.0
+    """RBFInterpolator smoothing of the spline, in mm^2 units (heights and positions in mm):
+    averages the sensor's noise instead of interpolating it."""
+    rim_smoothing_mm: float = 1.5
+    """Gaussian smoothing of the rim along its length (colour boundary roughness)."""
+    close_mm: float = 3.0
+    """Morphological closing of the plan-view wound region (a disc of this radius): bridges
+    notches where the bed's colour is not classified (specular highlights, shadowed edges);
+    concavities of the rim sharper than this are lost."""
+    rim_half_way: bool = True
+    """Colour rim: move it to where the colour is half-way between bed and skin (the
+    recorded boundary is blurred; a class threshold alone biases it toward one side)."""
+    rim_sigma_spacing: float = 0.5
+    """Rim position uncertainty, in point spacings."""
+    depth_smoothing_mm: float = 0.5
+    """The depth map is smoothed by this Gaussian before its maximum is taken (noise)."""
+    hidden_tol_mm: float = 3.0
+    """A wound point this far below the plan view's top surface, outside the rim, is under
+    the skin: undermining or tunnel."""
+    undermining_reach_mm: float = 60.0
+    """... counted only this close to the rim."""
+    min_wound_points: int = 200
+    """Fewer wound points than this: no wound (exit 1)."""
+    colour: ColorDetectorConfig = field(default_factory=ColorDetectorConfig)
+    """Tissue colour thresholds (CIELAB), the detector's."""
+    seed: int = 0
+    """Seeds the sample of ring pixels the spline is fitted to."""
+
+
+MEASURE_NAMES = ("perimeter", "opening_area", "opening_area_projected", "bed_area", "length",
+                 "width", "max_depth", "mean_depth", "volume", "undermined_volume",
+                 "undermining_extent")
+
+
+@dataclass
+class WoundMeasurement:
+    """What ``measure_wound`` found.
+
+    Attributes
+    ----------
+    rim_xyz : (k, 3) float
+        The rim, closed (the last point joins the first), in the cloud's frame.
+    measures : dict
+        name -> {value, unit, uncertainty, seen_fraction, method}.
+    depth : (nu, nv) float
+        Depth map (m, NaN outside the rim) in the plan view; ``grid``, ``frame`` describe it.
+    """
+
+    frame: Any
+    grid: Any
+    rim_xyz: np.ndarray
+    rim_uv: np.ndarray
+    rim_source: str
+    measures: dict[str, dict]
+    tissue: dict[str, Any]
+    complete: bool
+    missing: list[str]
+    notes: list[str]
+    skin_model: str
+    depth: np.ndarray
+    mask: np.ndarray
+    sigma_h: float
+    spacing: float
+    body_axis: str
+    wound_points: np.ndarray
+
+    def body(self) -> dict[str, Any]:
+        return {"complete": self.complete, "missing": self.missing,
+                "skin_model": self.skin_model, "measures": self.measures,
+                "tissue": self.tissue, "body_axis": self.body_axis, "notes": self.notes,
+                "frame": self.frame.to_dict(), "noise": {"skin_model_rms_m": self.sigma_h,
+                                                          "point_spacing_m": self.spacing}}
+
+
+def _m(value, unit, unc, seen, method) -> dict:
+    return {"value": float(value), "unit": unit, "uncertainty": float(unc),
+            "seen_fraction": None if seen is None else float(seen), "method": method}
+
+
+def _largest_patch(points: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of the largest connected patch of ``points`` (neighbours within ``radius``)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    n = len(points)
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    return np.flatnonzero(lab == np.bincount(lab).argmax())
+
+
+def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
+                  wound: np.ndarray | None = None, rim: np.ndarray | None = None,
+                  body_axis: np.ndarray | None = None,
+                  config: MeasureConfig | None = None) -> WoundMeasurement:
+    """Measure the wound in a recorded cloud.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        The recording (metres), skin around the wound included.
+    colors : (n, 3) uint8, optional
+        Recorded colours: the rim's source when neither ``wound`` nor ``rim`` is given, and
+        the tissue classes.
+    wound : (n,) bool, optional
+        A per-point wound flag (a segmentation) as the rim's source.
+    rim : (k, 3) float, optional
+        A closed rim polyline (``rim.read_rim``) as the rim's source.
+    body_axis : (3,) float, optional
+        Head-to-toe direction: length is measured along it, width across it.
+
+    Raises
+    ------
+    NoAnswerError
+        No wound (too few wound points), no skin around it, or a rim that cannot be traced:
+        nothing trustworthy to measure.
+    """
+    from scipy import ndimage
+    from scipy.interpolate import RBFInterpolator
+    from scipy.spatial import cKDTree
+
+    from surfcli.measure import rim as rimlib
+    from surfcli.measure.planview import PlanFrame, fill_nearest, plan_grid
+    from surfcli.measure.tissue import CLASS_NAMES, tissue_classes, thresholds_text
+    from surfcli.runs.clouds import median_spacing
+
+    cfg = config or MeasureConfig()
+    points = np.asarray(points, float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (n, 3), got {points.shape}")
+    spacing = median_spacing(points, seed=cfg.seed)
+    if not spacing > 0:
+        raise NoAnswerError("measure failed: the cloud's points coincide")
+    px = cfg.pixel_mm / 1000 if cfg.pixel_mm else max(0.25e-3, 0.5 * spacing)
+    classes = (tissue_classes(colors, cfg.colour) if colors is not None
+               else np.zeros(len(points), np.int8))
+    source = "polyline" if rim is not None else "mask" if wound is not None else "colour"
+    if source == "colour" and colors is None:
+        raise NoAnswerError("measure failed: the cloud has no colours and no wound mask or "
+                            "rim was given, so the rim cannot be found")
+    flag = (np.asarray(wound).astype(bool) if wound is not None else classes > 0)
+    inner, outer = cfg.ring_inner_mm / 1000, cfg.ring_outer_mm / 1000
+
+    # 1-2. the wound patch and its frame
+    if rim is None:
+        w_idx = np.flatnonzero(flag)
+        if len(w_idx) < cfg.min_wound_points:
+            raise NoAnswerError(f"rim not found: {len(w_idx)} wound-coloured points (at least "
+                                f"{cfg.min_wound_points} needed); is there a wound in view?")
+        patch = w_idx[_largest_patch(points[w_idx], 3.0 * spacing)]
+        if len(patch) < cfg.min_wound_points:
+            raise NoAnswerError(f"rim not found: the largest wound patch has {len(patch)} "
+                                "points")
+        wpts = points[patch]
+        skin_idx = np.flatnonzero(~flag)
+        d, _ = cKDTree(wpts).query(points[skin_idx], distance_upper_bound=outer + 1e-3,
+                                   workers=-1)
+        ring_pts = points[skin_idx[(d >= inner) & (d <= outer)]]
+    else:
+        wpts = rim
+        d, _ = cKDTree(rim).query(points, distance_upper_bound=outer + 1e-3, workers=-1)
+        ring_pts = points[(d >= inner) & (d <= outer)]
+        # below the rim's plane: the points the rim encloses
+        below = points[d < inner]
+        wpts = below if len(below) > 10 else rim
+    if len(ring_pts) < 50:
+        raise NoAnswerError(f"rim not found: only {len(ring_pts)} skin points recorded "
+                            f"{cfg.ring_inner_mm:g}-{cfg.ring_outer_mm:g} mm around the wound")
+    frame = PlanFrame.fit(ring_pts, wpts, body_axis)
+    wuv = frame.to_uvh(wpts)
+    margin = outer + 0.012
+    lo = wuv[:, :2].min(axis=0) - margin
+    hi = wuv[:, :2].max(axis=0) + margin
+    uvh = frame.to_uvh(points)
+    floor = wuv[:, 2].min() - 0.02
+    keep = np.all((uvh[:, :2] >= lo) & (uvh[:, :2] <= hi), axis=1) & (uvh[:, 2] > floor)
+    uvh_k = uvh[keep]
+    mark = (flag.astype(np.int8) if source == "mask" else classes)[keep]
+    chroma = None if colors is None else _chromaticity(np.asarray(colors)[keep])
+    grid = plan_grid(uvh_k, mark, px, lo, hi, fill=1.5 * spacing, values=chroma)
+    u, v = grid.centres()
+
+    # 3. the rim
+    if rim is None:
+        wmask = grid.seen & (grid.cls > 0)
+        if px < spacing:   # a pixel finer than the samples: remove single-pixel speckle
+            wmask = ndimage.binary_opening(wmask)
+        lab, nlab = ndimage.label(wmask)
+        if nlab == 0:
+            raise NoAnswerError("rim not found: no wound region in the plan view")
+        iu, iv, inside = grid.pixel_of(wuv[:, :2])
+        votes = np.bincount(lab[iu[inside], iv[inside]], minlength=nlab + 1)
+        votes[0] = 0
+        region = lab == votes.argmax()
+        r_close = max(1, int(round(cfg.close_mm / 1000 / px)))
+        region = ndimage.binary_closing(region, structure=_disk(r_close))
+        region = ndimage.binary_fill_holes(region)
+        contour = rimlib.mask_contour(region, u, v)
+        if len(contour) < 8:
+            raise NoAnswerError("rim not found: the wound region has no closed boundary")
+        step = min(px, 0.5e-3)
+        rim_uv = rimlib.resample_closed(contour, step)
+        if source == "colour" and grid.values is not None and cfg.rim_half_way:
+            rim_uv = _refine_rim(rim_uv, grid, region, step, cfg)
+        rim_uv_rough = rimlib.smooth_closed(rim_uv, 0.5e-3 / step)
+        rim_uv = rimlib.smooth_closed(rim_uv, cfg.rim_smoothing_mm / 1000 / step)
+    else:
+        rim_uv = rimlib.resample_closed(frame.to_uvh(rim)[:, :2], min(px, 0.5e-3))
+        rim_uv_rough = rim_uv
+    mask = rimlib.rasterize(rim_uv, u, v)
+    if mask.sum() < 16:
+        raise NoAnswerError("rim not found: the rim encloses almost nothing "
+                            f"({mask.sum()} plan-view pixels)")
+    if np.any(mask[[0, -1], :]) or np.any(mask[:, [0, -1]]):
+        raise NoAnswerError("rim not found: the wound region reaches the edge of the "
+                            "recording's plan view (the rim was not recorded all round)")
+
+    # 4. the skin model
+    dist_out = ndimage.distance_transform_edt(~mask) * px
+    is_skin = grid.cls == 0 if source != "polyline" else np.ones_like(mask)
+    ring = grid.seen & is_skin & (dist_out >= inner) & (dist_out <= outer)
+    n_ring = int(ring.sum())
+    if n_ring < 50:
+        raise NoAnswerError(f"rim not found: only {n_ring} periwound pixels seen "
+                            f"{cfg.ring_inner_mm:g}-{cfg.ring_outer_mm:g} mm outside the rim, "
+                            "too few for the skin model")
+    ring_uv = grid.uv_of(ring)
+    ring_h = grid.top[ring]
+    rng = np.random.default_rng(cfg.seed)
+    order = rng.permutation(n_ring)
+    fit_i = order[:cfg.tps_points]
+    chk_i = order[cfg.tps_points:cfg.tps_points + 3000]
+    tps = RBFInterpolator(ring_uv[fit_i] * 1000, ring_h[fit_i] * 1000,
+                          kernel="thin_plate_spline", smoothing=cfg.tps_smoothing, degree=1)
+
+    def skin(uv):
+        return tps(np.asarray(uv) * 1000) / 1000
+
+    if len(chk_i) >= 20:
+        sigma_h = float(np.sqrt(np.mean((skin(ring_uv[chk_i]) - ring_h[chk_i]) ** 2)))
+    else:  # all ring pixels fitted: the fit residual (optimistic) is all there is
+        sigma_h = float(np.sqrt(np.mean((skin(ring_uv) - ring_h) ** 2)))
+    # skin heights on the rim's neighbourhood (mask dilated by a band for the area integrals)
+    band = max(3, int(np.ceil(1.5e-3 / px)))
+    region = ndimage.binary_dilation(mask, structure=_disk(band))
+    S = np.full(grid.shape, np.nan)
+    S[region] = skin(grid.uv_of(region))
+    S = fill_nearest(S, region)
+    rim_h = skin(rim_uv)
+    rim_xyz = frame.to_xyz(np.column_stack((rim_uv, rim_h)))
+
+    # 5. depth, areas, volume
+    known = grid.seen
+    top = fill_nearest(np.where(known, grid.top, np.nan), known) if known.any() else grid.top
+    D = S - top
+    D_in = np.where(mask, D, np.nan)
+    seen_bed = float((mask & known).sum() / mask.sum())
+    A_px = px * px
+    A_plan = float(mask.sum()) * A_px
+    volume = float(np.nansum(D_in)) * A_px
+    sig_px = cfg.depth_smoothing_mm / 1000 / px
+    Ds = ndimage.gaussian_filter(np.where(region, D, 0.0), sig_px) if sig_px > 0 else D
+    sel = mask & known
+    max_depth = float(Ds[sel].max()) if sel.any() else float("nan")
+    mean_depth = volume / A_plan
+
+    def area_factor(H):
+        Hs = ndimage.gaussian_filter(H, 1.0)
+        gu, gv = np.gradient(Hs, px)
+        return np.sqrt(1.0 + gu * gu + gv * gv)
+
+    H = np.where(mask, top, S)
+    a_bed = area_factor(H)
+    a_skin = area_factor(S)
+    bed_area = float(a_bed[region].sum() - a_skin[region & ~mask].sum()) * A_px
+    A_poly = rimlib.polygon_area(rim_uv)
+    opening_area = A_poly * float(a_skin[mask].mean())
+    c3 = rim_xyz - rim_xyz.mean(axis=0)
+    _, _, vt = np.linalg.svd(c3, full_matrices=False)
+    rim_plane = c3 @ vt[:2].T
+    opening_proj = rimlib.polygon_area(rim_plane)
+    perimeter = rimlib.closed_length(rim_xyz)
+    rough_perimeter = rimlib.closed_length(frame.to_xyz(np.column_stack(
+        (rim_uv_rough, skin(rim_uv_rough)))))
+    length, width, axis_used = _length_width(rim_xyz, vt, body_axis)
+
+    # rim seen: share of rim samples on seen pixels
+    iu, iv, inside = grid.pixel_of(rim_uv)
+    rim_seen = float(np.mean(inside & known[iu, iv]))
+
+    # undermining: wound points under the plan view's top surface beyond the rim
+    w_keep = (flag[keep] if source != "polyline" else classes[keep] > 0)
+    iu, iv, inside = grid.pixel_of(uvh_k[:, :2])
+    hidden = (w_keep & inside & ~mask[iu, iv] & known[iu, iv]
+              & (uvh_k[:, 2] < grid.top[iu, iv] - cfg.hidden_tol_mm / 1000)
+              & (dist_out[iu, iv] <= cfg.undermining_reach_mm / 1000))
+    if hidden.any():
+        flat = iu[hidden] * grid.shape[1] + iv[hidden]
+        hh = uvh_k[hidden, 2]
+        hmax = np.full(grid.top.size, -np.inf)
+        hmin = np.full(grid.top.size, np.inf)
+        np.maximum.at(hmax, flat, hh)
+        np.minimum.at(hmin, flat, hh)
+        cols = np.unique(flat)
+        und_vol = float(np.sum(hmax[cols] - hmin[cols])) * A_px
+        und_area = len(cols) * A_px
+        und_ext = float(dist_out[iu[hidden], iv[hidden]].max())
+    else:
+        und_vol = und_area = und_ext = 0.0
+
+    # uncertainties
+    dr = cfg.rim_sigma_spacing * max(spacing, px)
+    unseen = 1.0 - seen_bed
+    u_perim = 2 * np.pi * dr + abs(rough_perimeter - perimeter)
+    u_open = perimeter * dr
+    u_bed = perimeter * dr * max(1.0, bed_area / max(opening_area, 1e-12)) + unseen * bed_area
+    u_vol = A_plan * sigma_h + perimeter * dr * max(mean_depth, 0.0) * 0.5 + unseen * volume
+    u_maxd = 2.0 * sigma_h + px
+    u_meand = sigma_h + u_vol / A_plan
+    meas = {
+        "perimeter": _m(perimeter, "m", u_perim, rim_seen,
+                        "length of the closed rim polyline on the skin model (3D)"),
+        "opening_area": _m(opening_area, "m2", u_open, rim_seen,
+                           "area of the skin model's surface inside the rim (the spanning "
+                           "surface)"),
+        "opening_area_projected": _m(opening_proj, "m2", u_open, rim_seen,
+                                     "area enclosed by the rim projected on its best-fit plane"),
+        "bed_area": _m(bed_area, "m2", u_bed, seen_bed,
+                       "area of the recorded wound surface inside the rim, seen along the "
+                       "skin normal (walls included)"),
+        "length": _m(length, "m", 2 * dr, rim_seen,
+                     "longest extent of the rim" + (" along the body axis" if axis_used
+                                                    else " (the body axis is unknown)")),
+        "width": _m(width, "m", 2 * dr, rim_seen, "extent of the rim perpendicular to the "
+                                                 "length, in the rim's plane"),
+        "max_depth": _m(max_depth, "m", u_maxd, seen_bed,
+                        "largest depth of the recorded bed below the skin model, along the "
+                        "skin normal"),
+        "mean_depth": _m(mean_depth, "m", u_meand, seen_bed,
+                         "volume divided by the plan-view area inside the rim"),
+        "volume": _m(volume, "m3", u_vol, seen_bed,
+                     "between the skin model and the recorded bed inside the rim (the open "
+                     "cavity; undermining not included)"),
+        "undermined_volume": _m(und_vol, "m3", und_vol + und_area * 2 * sigma_h, None,
+                                "lower bound: in each plan-view column beyond the rim, between "
+                                "the highest and lowest wound surface seen under the skin"),
+        "undermining_extent": _m(und_ext, "m", dr if und_ext > 0 else 0.0, None,
+                                 "farthest wound surface seen under the skin beyond the rim, "
+                                 "measured in the plane from the rim"),
+    }
+    # tissue shares of the seen bed area
+    weights = a_bed * A_px
+    tis = {}
+    tot = 0.0
+    for k, name in CLASS_NAMES.items():
+        tis[name] = float(weights[sel & (grid.cls == k)].sum()) if source != "mask" else 0.0
+        tot += tis[name]
+    tissue = {name: (tis[name] / tot if tot > 0 else None) for name in CLASS_NAMES.values()}
+    tissue["classified_share"] = (tot / float(weights[sel].sum())) if sel.any() else 0.0
+    tissue["thresholds"] = thresholds_text(cfg.colour)
+
+    missing, notes = [], []
+    if seen_bed < 0.98:
+        missing.append(f"{100 * unseen:.1f} % of the wound bed inside the rim was not seen "
+                       "(occluded, or an opening such as a tunnel's); depth and volume there "
+                       "are interpolated")
+    if rim_seen < 0.98:
+        missing.append(f"{100 * (1 - rim_seen):.1f} % of the rim lies where nothing was "
+                       "recorded")
+    if und_area > 0:
+        notes.append(f"wound surface seen under the skin beyond the rim over "
+                     f"{und_area * 1e4:.2f} cm^2, up to {und_ext * 1000:.1f} mm from the rim "
+                     "(undermining or a tunnel): only what a view saw into is measured, so its "
+                     "extent and volume are lower bounds")
+    else:
+        notes.append("no wound surface was seen under the skin beyond the rim: no undermining "
+                     "seen (a probe, not a camera, rules it out)")
+    skin_model = (f"thin-plate spline (scipy RBFInterpolator, degree-1 polynomial, smoothing "
+                  f"{cfg.tps_smoothing:g} mm^2) over the periwound ring "
+                  f"{cfg.ring_inner_mm:g}-{cfg.ring_outer_mm:g} mm outside the rim "
+                  f"({min(n_ring, cfg.tps_points)} of {n_ring} ring pixels; RMS residual "
+                  f"{sigma_h * 1000:.3f} mm on the others)")
+    return WoundMeasurement(
+        frame=frame, grid=grid, rim_xyz=rim_xyz, rim_uv=rim_uv, rim_source=source,
+        measures=meas, tissue=tissue, complete=not missing, missing=missing, notes=notes,
+        skin_model=skin_model, depth=D_in, mask=mask, sigma_h=sigma_h, spacing=spacing,
+        body_axis="known" if body_axis is not None else "unknown", wound_points=wpts)
+
+
+def _refine_rim(rim_uv, grid, region, step, cfg) -> np.ndarray:
+    """The colour rim located at half contrast (``rim.refine_half_way``) of the colour
+    difference from the periwound skin's median colour, in linear-RGB chromaticity: shading
+    (the bed's walls and the rim's rounded edge are lit at grazing angles) scales all three
+    channels and leaves chromaticity alone, where it moves CIELAB chroma below the class
+    thresholds."""
+    from scipy import ndimage
+
+    from surfcli.measure import rim as rimlib
+    from surfcli.measure.planview import fill_nearest
+
+    dist = ndimage.distance_transform_edt(~region) * grid.px
+    ring = grid.seen & (grid.cls == 0) & (dist >= cfg.ring_inner_mm / 1000) & \
+        (dist <= cfg.ring_outer_mm / 1000)
+    if ring.sum() < 20:
+        return rim_uv
+    skin_lab = np.median(grid.values[ring], axis=0)
+    F = np.linalg.norm(grid.values - skin_lab, axis=2)
+    known = np.isfinite(F)
+    F = fill_nearest(np.where(known, F, 0.0), known)
+    out = rimlib.refine_half_way(rim_uv, F, grid.u0, grid.v0, grid.px, min_contrast=0.02)
+    return rimlib.resample_closed(out, step)
+
+
+def _chromaticity(colors: np.ndarray) -> np.ndarray:
+    """(n, 3) uint8 sRGB -> (n, 2) linear-RGB chromaticity (r, g shares of r + g + b)."""
+    c = colors.astype(np.float32) / 255.0
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    tot = np.maximum(lin.sum(axis=1, keepdims=True), 1e-4)
+    return (lin / tot)[:, :2]
+
+
+def _length_width(rim_xyz: np.ndarray, vt: np.ndarray, body_axis) -> tuple[float, float, bool]:
+    """Length and width of the rim in its best-fit plane (rows of ``vt``): the longest
+    extent (or the extent along ``body_axis``) and the extent perpendicular to it."""
+    from scipy.spatial import ConvexHull
+
+    q = (rim_xyz - rim_xyz.mean(axis=0)) @ vt[:2].T
+    if body_axis is not None:
+        a = np.asarray(body_axis, float) @ vt[:2].T
+        d = a / np.linalg.norm(a)
+    else:
+        hull = q[ConvexHull(q).vertices]
+        diff = hull[:, None, :] - hull[None, :, :]
+        dist = np.einsum("ijk,ijk->ij", diff, diff)
+        i, j = np.unravel_index(np.argmax(dist), dist.shape)
+        d = (hull[i] - hull[j]) / np.sqrt(dist[i, j])
+    perp = np.array([-d[1], d[0]])
+    along, across = q @ d, q @ perp
+    return (float(along.max() - along.min()), float(across.max() - across.min()),
+            body_axis is not None)
+
+
+def _disk(r: int) -> np.ndarray:
+    y, x = np.mgrid[-r:r + 1, -r:r + 1]
+    return x * x + y * y <= r * r

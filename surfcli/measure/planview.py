@@ -92,6 +92,9 @@ class PlanGrid:
     cls: np.ndarray
     seen: np.ndarray
     values: np.ndarray | None = None
+    top_index: np.ndarray | None = None
+    """(nu, nv) int: index (into the points given) of each pixel's own top point, -1 where
+    no point falls in the pixel (before filling)."""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -158,17 +161,20 @@ def plan_grid(uvh: np.ndarray, cls: np.ndarray, px: float, lo: np.ndarray, hi: n
         vals = np.full((nu * nv, values.shape[1]), np.nan)
         vals[flat[last]] = values[src[last]]
         vals = vals.reshape(nu, nv, -1)
+    top_i = np.full(nu * nv, -1, np.int64)
+    top_i[flat[last]] = src[last]
+    top_i = top_i.reshape(nu, nv)
     top, top_c = top.reshape(nu, nv), top_c.reshape(nu, nv)
     hit = np.isfinite(top)
     if not hit.any():
-        return PlanGrid(float(lo[0]), float(lo[1]), px, top, top_c, hit, vals)
+        return PlanGrid(float(lo[0]), float(lo[1]), px, top, top_c, hit, vals, top_i)
     dist, (ju, jv) = ndimage.distance_transform_edt(~hit, return_indices=True)
     seen = dist * px <= fill
     top = np.where(seen, top[ju, jv], np.nan)
     top_c = np.where(seen, top_c[ju, jv], -1).astype(np.int8)
     if vals is not None:
         vals = np.where(seen[..., None], vals[ju, jv], np.nan)
-    return PlanGrid(float(lo[0]), float(lo[1]), px, top, top_c, seen, vals)
+    return PlanGrid(float(lo[0]), float(lo[1]), px, top, top_c, seen, vals, top_i)
 
 
 def fill_nearest(values: np.ndarray, known: np.ndarray) -> np.ndarray:

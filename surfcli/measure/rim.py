@@ -3,9 +3,9 @@
 From a plan-view mask (colour or a per-point wound flag) the rim is the 0.5 iso-line of the
 mask blurred by one pixel (sub-pixel, not a staircase: a staircase's length overstates a
 curve's by up to 4/pi), resampled evenly and smoothed along its length with a Gaussian of
-``smoothing`` metres (the colour boundary of a recording is rough at the point spacing; the
-smoothing shrinks a circle of radius R by about sigma^2 / 2R, 0.03 mm for a 3 cm wound). A
-user's polyline (``read_rim``) is taken as given.
+``smoothing`` metres (the colour boundary of a recording is rough at the point spacing),
+compensated for the shrinkage a Gaussian causes. A user's polyline (``read_rim``) is taken
+as given.
 """
 
 from __future__ import annotations
@@ -44,12 +44,15 @@ def resample_closed(poly: np.ndarray, step: float) -> np.ndarray:
 
 
 def smooth_closed(poly: np.ndarray, sigma_pts: float) -> np.ndarray:
-    """Gaussian smoothing along a closed, evenly sampled polyline (sigma in samples)."""
+    """Gaussian smoothing along a closed, evenly sampled polyline (sigma in samples), with
+    its shrinkage compensated: ``2 G(x) - G(G(x))`` (a plain Gaussian pulls a curve of
+    radius R in by sigma^2 / 2R; the compensated filter's pull is of order sigma^4)."""
     from scipy.ndimage import gaussian_filter1d
 
     if sigma_pts <= 0:
         return poly.copy()
-    return gaussian_filter1d(poly, sigma_pts, axis=0, mode="wrap")
+    g1 = gaussian_filter1d(poly, sigma_pts, axis=0, mode="wrap")
+    return 2 * g1 - gaussian_filter1d(g1, sigma_pts, axis=0, mode="wrap")
 
 
 def mask_contour(mask: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -46,16 +46,18 @@ class MeasureConfig:
     wound's; the paper is silent, this is the choice)."""
     tps_points: int = 1500
     """Ring pixels the thin-plate spline is fitted to (a seeded sample; the rest check it)."""
-    tps_smoothing: float = 1.0
-    """RBFInterpolator smoothing of the spline, in mm^2 units (heights and positions in mm):
-    averages the sensor's noise instead of interpolating it."""
+    tps_smoothing: float = 300.0
+    """RBFInterpolator smoothing of the spline (positions and heights in mm): averages the
+    sensor's noise instead of interpolating it. Chosen on the noisy spherical cap (0.2 mm
+    noise: volume error 4.6 % at 1, under 1 % at 300) and the wound-pressure recording
+    (the held-out residual is smallest near 300)."""
     rim_smoothing_mm: float = 1.5
     """Gaussian smoothing of the rim along its length (colour boundary roughness)."""
     close_mm: float = 3.0
     """Morphological closing of the plan-view wound region (a disc of this radius): bridges
     notches where the bed's colour is not classified (specular highlights, shadowed edges);
     concavities of the rim sharper than this are lost."""
-    rim_half_way: bool = True
+    rim_half_way: bool = False
     """Colour rim: move it to where the colour is half-way between bed and skin (the
     recorded boundary is blurred; a class threshold alone biases it toward one side)."""
     rim_sigma_spacing: float = 0.5
@@ -209,8 +211,15 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
         wpts = rim
         d, _ = cKDTree(rim).query(points, distance_upper_bound=outer + 1e-3, workers=-1)
         ring_pts = points[(d >= inner) & (d <= outer)]
-        # below the rim's plane: the points the rim encloses
-        below = points[d < inner]
+        # the points the rim encloses, seen along its own plane's normal: the bed, which
+        # orients the skin normal (the bed lies below the skin)
+        from matplotlib.path import Path as MplPath
+
+        rc = rim.mean(axis=0)
+        _, _, rvt = np.linalg.svd(rim - rc, full_matrices=False)
+        near = np.flatnonzero(d <= outer)
+        inside = MplPath((rim - rc) @ rvt[:2].T).contains_points((points[near] - rc) @ rvt[:2].T)
+        below = points[near[inside]]
         wpts = below if len(below) > 10 else rim
     if len(ring_pts) < 50:
         raise NoAnswerError(f"rim not found: only {len(ring_pts)} skin points recorded "
@@ -292,9 +301,7 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     # skin heights on the rim's neighbourhood (mask dilated by a band for the area integrals)
     band = max(3, int(np.ceil(1.5e-3 / px)))
     region = ndimage.binary_dilation(mask, structure=_disk(band))
-    S = np.full(grid.shape, np.nan)
-    S[region] = skin(grid.uv_of(region))
-    S = fill_nearest(S, region)
+    S = fill_nearest(_skin_on_region(skin, grid, region), region)
     rim_h = skin(rim_uv)
     rim_xyz = frame.to_xyz(np.column_stack((rim_uv, rim_h)))
 
@@ -314,14 +321,12 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     mean_depth = volume / A_plan
 
     def area_factor(H):
-        Hs = ndimage.gaussian_filter(H, 1.0)
-        gu, gv = np.gradient(Hs, px)
+        gu, gv = np.gradient(H, px)
         return np.sqrt(1.0 + gu * gu + gv * gv)
 
-    H = np.where(mask, top, S)
-    a_bed = area_factor(H)
+    a_bed = area_factor(np.where(mask, top, S))   # tissue shares' weights
     a_skin = area_factor(S)
-    bed_area = float(a_bed[region].sum() - a_skin[region & ~mask].sum()) * A_px
+    bed_area = _bed_area(uvh_k, grid, mask, region, A_plan, sigma_h, spacing)
     A_poly = rimlib.polygon_area(rim_uv)
     opening_area = A_poly * float(a_skin[mask].mean())
     c3 = rim_xyz - rim_xyz.mean(axis=0)
@@ -458,6 +463,68 @@ def _refine_rim(rim_uv, grid, region, step, cfg) -> np.ndarray:
     F = fill_nearest(np.where(known, F, 0.0), known)
     out = rimlib.refine_half_way(rim_uv, F, grid.u0, grid.v0, grid.px, min_contrast=0.02)
     return rimlib.resample_closed(out, step)
+
+
+def _bed_area(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> float:
+    """Area of the recorded surface inside the rim: the plan view's top points (each
+    pixel's own, at its recorded position) triangulated in the plane (Delaunay) and lifted
+    to their heights; the triangles with a vertex inside the rim are summed. A steep
+    wall's points are the tops of their pixels along the rim, so the triangles between them
+    and the bed span the wall (a height field smoothed or sampled on the pixel grid would
+    lose it). Unseen plan area inside the rim counts at the seen part's area ratio.
+
+    The heights are first averaged over neighbours within 2.5 point spacings whose height
+    differs by less than 3 ``sigma_h`` (the skin model's residual) plus a 45 degree slope, twice: the sensor's noise would
+    otherwise add its roughness to the area (+18 % for 0.2 mm noise at 0.5 mm spacing), and
+    a wall's step is kept."""
+    from scipy.spatial import Delaunay, cKDTree
+
+    sel = region & (grid.top_index >= 0)
+    p = uvh[grid.top_index[sel]].copy()
+    if len(p) < 3:
+        return float("nan")
+    pairs = cKDTree(p[:, :2]).query_pairs(2.5 * spacing, output_type="ndarray")
+    if len(pairs) and sigma_h > 0:
+        i, j = pairs[:, 0], pairs[:, 1]
+        ok = np.abs(p[i, 2] - p[j, 2]) < 3 * sigma_h + 2.5 * spacing   # up to 45 deg slopes
+        i, j = i[ok], j[ok]
+        n = len(p)
+        cnt = 1 + np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+        for _ in range(2):
+            p[:, 2] = (p[:, 2] + np.bincount(i, p[j, 2], n) + np.bincount(j, p[i, 2], n)) / cnt
+    tri = Delaunay(p[:, :2]).simplices
+    iu, iv, inside = grid.pixel_of(p[:, :2])
+    vin = inside & mask[iu, iv]
+    t = p[tri[vin[tri].any(axis=1)]]   # a wall's triangles reach from the bed to the rim
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    # plan area of the kept triangles vs the rim's: long triangles over unseen gaps count
+    # too, so scale to the plan area of the rim's pixels that were seen
+    tp = t[:, :, :2]
+    plan = 0.5 * np.abs((tp[:, 1, 0] - tp[:, 0, 0]) * (tp[:, 2, 1] - tp[:, 0, 1])
+                        - (tp[:, 1, 1] - tp[:, 0, 1]) * (tp[:, 2, 0] - tp[:, 0, 0]))
+    return float(area.sum() * A_plan / max(plan.sum(), 1e-12))
+
+
+def _skin_on_region(skin, grid, region) -> np.ndarray:
+    """The skin model on the pixels of ``region`` (NaN elsewhere): evaluated on a lattice
+    of at most 1 mm over the region's box and interpolated by cubic splines (a spline's
+    evaluation costs its centres per point; the skin is smooth at 1 mm)."""
+    from scipy.ndimage import map_coordinates
+
+    iu, iv = np.nonzero(region)
+    k = max(1, int(np.floor(1e-3 / grid.px)))
+    i0, j0 = max(iu.min() - 2 * k, 0), max(iv.min() - 2 * k, 0)
+    i1, j1 = iu.max() + 2 * k, iv.max() + 2 * k
+    ci = np.arange(i0, i1 + k, k)
+    cj = np.arange(j0, j1 + k, k)
+    CI, CJ = np.meshgrid(ci, cj, indexing="ij")
+    uv = np.column_stack((grid.u0 + (CI.ravel() + 0.5) * grid.px,
+                          grid.v0 + (CJ.ravel() + 0.5) * grid.px))
+    coarse = skin(uv).reshape(CI.shape)
+    out = np.full(grid.shape, np.nan)
+    out[iu, iv] = map_coordinates(coarse, [(iu - i0) / k, (iv - j0) / k], order=3,
+                                  mode="nearest")
+    return out
 
 
 def _chromaticity(colors: np.ndarray) -> np.ndarray:

@@ -1,0 +1,240 @@
+"""``surfcli measure``: known-answer wounds (a spherical cap and a cylindrical pit in flat skin,
+as clouds, a mesh and a noisy cloud; a circular rim polyline), bad input, and the command."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from surfcli.errors import InputError, NoAnswerError
+from surfcli.measure.wound import measure_wound
+
+SKIN = np.array([205, 160, 140], np.uint8)
+RED = np.array([180, 35, 35], np.uint8)
+YELLOW = np.array([215, 190, 100], np.uint8)
+STEP = 0.0005
+HALF = 0.045
+
+
+def _grid():
+    x = np.arange(-HALF, HALF + 1e-9, STEP)
+    X, Y = np.meshgrid(x, x, indexing="ij")
+    return X.ravel(), Y.ravel()
+
+
+def cap_cloud(a=0.02, h=0.008, noise=0.0, seed=0):
+    """Flat skin z = 0 with a spherical-cap pit (opening radius a, depth h), red inside
+    (yellow in the half x > 0.01), on a 0.5 mm grid."""
+    x, y = _grid()
+    r = np.hypot(x, y)
+    R = (a * a + h * h) / (2 * h)
+    z = np.where(r < a, -(np.sqrt(np.maximum(R * R - r * r, 0)) - (R - h)), 0.0)
+    z = z + np.random.default_rng(seed).normal(0, noise, len(z)) if noise else z
+    col = np.where((r < a)[:, None], np.where((x > 0.01)[:, None], YELLOW, RED), SKIN)
+    truth = {"opening_area": np.pi * a * a, "perimeter": 2 * np.pi * a,
+             "bed_area": np.pi * (a * a + h * h), "max_depth": h,
+             "volume": np.pi * h * (3 * a * a + h * h) / 6, "length": 2 * a, "width": 2 * a}
+    return np.column_stack((x, y, z)), col.astype(np.uint8), truth
+
+
+def pit_cloud(a=0.015, h=0.006):
+    """Flat skin with a cylindrical pit (radius a, depth h): skin and floor on the grid,
+    the wall sampled at 0.5 mm."""
+    x, y = _grid()
+    r = np.hypot(x, y)
+    z = np.where(r < a, -h, 0.0)
+    n_t, n_z = int(2 * np.pi * a / STEP), int(h / STEP)
+    t, zz = np.meshgrid(np.linspace(0, 2 * np.pi, n_t, endpoint=False),
+                        np.linspace(-h, 0, n_z, endpoint=False)[1:], indexing="ij")
+    wall = np.column_stack((a * np.cos(t.ravel()), a * np.sin(t.ravel()), zz.ravel()))
+    pts = np.vstack((np.column_stack((x, y, z)), wall))
+    col = np.vstack((np.where((r < a)[:, None], RED, SKIN), np.tile(RED, (len(wall), 1))))
+    truth = {"opening_area": np.pi * a * a, "perimeter": 2 * np.pi * a,
+             "bed_area": np.pi * a * a + 2 * np.pi * a * h, "max_depth": h,
+             "volume": np.pi * a * a * h}
+    return pts, col.astype(np.uint8), truth
+
+
+def _check(m, truth, rel=0.015, depth_tol=2e-4):
+    q = m.measures
+    for name, want in truth.items():
+        got = q[name]["value"]
+        if name == "max_depth":
+            assert abs(got - want) <= depth_tol, (name, got, want)
+        else:
+            assert abs(got - want) <= rel * want, (name, got, want, (got - want) / want)
+
+
+def test_spherical_cap_cloud():
+    pts, col, truth = cap_cloud()
+    m = measure_wound(pts, col)
+    _check(m, truth)
+    assert m.complete and m.missing == []
+    assert m.measures["opening_area_projected"]["value"] == pytest.approx(
+        truth["opening_area"], rel=0.01)
+    # mean depth = volume / plan area; tissue: the yellow half-plane x > 1 cm of the disc
+    q = m.measures
+    assert q["mean_depth"]["value"] == pytest.approx(q["volume"]["value"] /
+                                                     truth["opening_area"], rel=0.02)
+    assert m.tissue["black"] == 0
+    assert 0.15 < m.tissue["yellow"] < 0.35 and m.tissue["red"] > 0.6
+    assert q["undermined_volume"]["value"] == 0
+
+
+def test_spherical_cap_noisy_cloud_within_uncertainty():
+    pts, col, truth = cap_cloud(noise=0.0002, seed=3)
+    m = measure_wound(pts, col)
+    _check(m, truth, rel=0.03, depth_tol=5e-4)
+    for name in ("opening_area", "volume", "max_depth", "perimeter"):
+        q = m.measures[name]
+        assert abs(q["value"] - truth[name]) <= 2 * q["uncertainty"], name
+    assert m.sigma_h == pytest.approx(0.0002, rel=0.5)   # the skin model sees the noise
+
+
+def test_cylindrical_pit_cloud():
+    """A vertical wall: its area comes from the triangles between the rim's and the bed's
+    top points; the volume loses the half pixel along the wall where the wall's top is the
+    pixel's top (px / a = 1.7 % here)."""
+    pts, col, truth = pit_cloud()
+    m = measure_wound(pts, col)
+    vol = truth.pop("volume")
+    _check(m, truth, rel=0.02, depth_tol=3e-4)
+    assert m.measures["volume"]["value"] == pytest.approx(vol, rel=0.03)
+
+
+def test_tilted_cap_is_measured_in_the_skin_frame():
+    """A rigid motion of the recording changes no measure."""
+    pts, col, truth = cap_cloud()
+    ang = np.radians(35)
+    R = np.array([[1, 0, 0], [0, np.cos(ang), -np.sin(ang)], [0, np.sin(ang), np.cos(ang)]])
+    m = measure_wound(pts @ R.T + [0.3, -0.2, 0.5], col)
+    _check(m, truth, rel=0.02)
+
+
+def test_rim_polyline_circle_known_perimeter():
+    pts, col, truth = cap_cloud()
+    t = np.linspace(0, 2 * np.pi, 721)       # closed: the last point repeats the first
+    a = 0.02
+    rim = np.column_stack((a * np.cos(t), a * np.sin(t), np.zeros_like(t)))[:-1]
+    m = measure_wound(pts, None, rim=rim)
+    assert m.rim_source == "polyline"
+    assert m.measures["perimeter"]["value"] == pytest.approx(2 * np.pi * a, rel=0.002)
+    assert m.measures["opening_area"]["value"] == pytest.approx(np.pi * a * a, rel=0.005)
+    assert m.measures["volume"]["value"] == pytest.approx(truth["volume"], rel=0.02)
+
+
+def test_no_wound_colour_is_no_answer():
+    pts, col, _ = cap_cloud()
+    col[:] = SKIN
+    with pytest.raises(NoAnswerError, match="rim not found"):
+        measure_wound(pts, col)
+
+
+def test_read_rim_refuses_open_and_malformed(tmp_path):
+    from surfcli.measure.rim import read_rim
+
+    t = np.linspace(0, 1.5 * np.pi, 100)          # three quarters of a circle
+    open_ = tmp_path / "open.json"
+    open_.write_text(json.dumps({"points": np.column_stack(
+        (0.02 * np.cos(t), 0.02 * np.sin(t), 0 * t)).tolist()}))
+    with pytest.raises(InputError, match="not closed"):
+        read_rim(open_)
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 2\n3 4\n")
+    with pytest.raises(InputError):
+        read_rim(bad)
+    nan = tmp_path / "nan.json"
+    nan.write_text("[[0, 0, NaN]]")
+    with pytest.raises(InputError):
+        read_rim(nan)
+
+
+# ---- the stage and the command ----------------------------------------------------------
+
+
+def _write_cloud(path, pts, col):
+    from surfcli.runs.clouds import Cloud, write_cloud
+
+    return write_cloud(path, Cloud(pts, col))
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "surfcli", "measure", *map(str, args)],
+                          capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[1])
+
+
+def test_stage_on_a_mesh_input(tmp_path):
+    """The cap as a triangle mesh with vertex colours: sampled, then measured."""
+    import open3d as o3d
+
+    from surfcli.runs.rundir import RunDir
+    from surfcli.stages import measure as stage
+
+    pts, col, truth = cap_cloud()
+    n = int(round(2 * HALF / STEP)) + 1
+    idx = np.arange(n * n).reshape(n, n)
+    q = np.column_stack((idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(),
+                         idx[:-1, 1:].ravel()))
+    tri = np.vstack((q[:, [0, 1, 2]], q[:, [0, 2, 3]]))
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(pts),
+                                     o3d.utility.Vector3iVector(tri))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(col / 255.0)
+    path = tmp_path / "cap_mesh.ply"
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    res = stage.run(RunDir(tmp_path / "run"), stage.Config(input=str(path), figure=False))
+    body = json.loads((tmp_path / "run" / "measure" / "measure.json").read_text())
+    assert body["input_kind"] == "mesh" and res.body == body
+    for name, want in truth.items():
+        got = body["measures"][name]["value"]
+        tol = 2e-4 if name == "max_depth" else 0.02 * want
+        assert abs(got - want) <= tol, (name, got, want)
+
+
+def test_cli_json_is_measure_json_and_bad_inputs(tmp_path):
+    pts, col, truth = cap_cloud()
+    cloud = _write_cloud(tmp_path / "cap.ply", pts, col)
+    run = tmp_path / "run"
+    r = _cli(run, "--input", cloud, "--json")
+    assert r.returncode == 0, r.stderr
+    body = json.loads(r.stdout)
+    assert body == json.loads((run / "measure" / "measure.json").read_text())
+    assert body["schema"] == "surfcli/measure@1" and body["rim"]["source"] == "colour"
+    assert set(body["measures"]) >= {"perimeter", "opening_area", "opening_area_projected",
+                                     "bed_area", "length", "width", "max_depth", "mean_depth",
+                                     "volume", "undermined_volume", "undermining_extent"}
+    rim = json.loads((run / "measure" / "rim.json").read_text())
+    assert rim["schema"] == "surfcli/measure-rim@1" and rim["closed"]
+    assert (run / "measure" / "measure.png").stat().st_size > 1000
+    before = (run / "measure" / "measure.json").read_bytes()
+
+    # a malformed input file: exit 2, one line, nothing lost
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 10\n"
+                    b"property float x\nend_header\n\x00\x01")
+    r = _cli(run, "--input", bad)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert (run / "measure" / "measure.json").read_bytes() == before
+    # a rim polyline that is not closed: exit 2
+    t = np.linspace(0, np.pi, 50)
+    rim_file = tmp_path / "rim.txt"
+    rim_file.write_text("\n".join(f"{0.02 * np.cos(a)} {0.02 * np.sin(a)} 0" for a in t))
+    r = _cli(run, "--input", cloud, "--rim-file", rim_file)
+    assert r.returncode == 2 and "not closed" in r.stderr
+    # no wound recording in the run (a run directory without nbv/final.ply): exit 2
+    r = _cli(run)
+    assert r.returncode == 2 and "no wound recording" in r.stderr
+    # no wound in the cloud (rim not found): exit 1, saying why
+    skin = _write_cloud(tmp_path / "skin.ply", pts, np.tile(SKIN, (len(pts), 1)))
+    r = _cli(run, "--input", skin, "--json")
+    assert r.returncode == 1 and "rim not found" in r.stderr
+    assert json.loads(r.stdout)["exit_code"] == 1
+    assert (run / "measure" / "measure.json").read_bytes() == before
+    # --compare needs two runs
+    r = _cli(run, "--compare")
+    assert r.returncode == 2

@@ -86,3 +86,190 @@ COMPARE_SMALL = {"params": {"wound_size": 0.08}, "tag": "-small"}
 
 if __name__ == "__main__" and "--record" in sys.argv:
     record_all()
+
+
+def _geometry(kind: str, seed: int, params: dict):
+    """The generator's geometry object (its signed-distance functions), rebuilt from the
+    scene's kind, seed and parameters exactly as the generator builds it."""
+    from surfcli.rig.sim.phantoms import wound_pressure as wp, wound_undercut as wu, \
+        wound_venous as wv
+
+    cls = {"wound-pressure": (wp.PressureParams, wp.PressureGeometry),
+           "wound-venous": (wv.VenousParams, wv.VenousGeometry),
+           "wound-undercut": (wu.UndercutParams, wu.UndercutGeometry)}[kind]
+    p = cls[0](**params).check()
+    return cls[1](p, np.random.default_rng(seed))
+
+
+def truth(scene_dir: Path, h: float = 0.0005, dw: float = 0.00025) -> dict:
+    """Ground truth of a wound phantom in the scene frame (see the module docstring)."""
+    from surfcli.measure import rim as rimlib
+    from surfcli.rig.sim.scene import load_scene
+
+    sc = load_scene(scene_dir)
+    gen = sc.generator
+    g = _geometry(gen["kind"], gen["seed"], gen["params"])
+    rim = np.asarray(sc.polylines["wound_boundary"], float)
+    gt = dict(gen["ground_truth"])
+    smooth = rimlib.smooth_closed(rimlib.resample_closed(rim, 0.0005), 0.0015 / 0.0005)
+    out = {"perimeter": rimlib.closed_length(smooth),
+           "opening_area_projected": gt["opening_area_m2"],
+           "wound_area_all": gt["wound_area_m2"], "cavity_volume_all": gt["volume_m3"]}
+    # the frame: the rim's best-fit plane, normal away from the wound
+    c = rim.mean(axis=0)
+    _, _, vt = np.linalg.svd(rim - c, full_matrices=False)
+    n = vt[2]
+    wound = next(m for m in sc.meshes if m.role == "wound")
+    if np.mean((wound.vertices - c) @ n) > 0:
+        n = -n
+    e1, e2 = vt[0], np.cross(n, vt[0])
+    uv = np.column_stack(((rim - c) @ e1, (rim - c) @ e2))
+    lo, hi = uv.min(axis=0) - 0.005, uv.max(axis=0) + 0.005
+    wv_ = (wound.vertices - c) @ n
+    ws = np.arange(wv_.min() - 0.003, 0.006, dw)[::-1]      # top down
+    us, vs = np.arange(lo[0], hi[0], h), np.arange(lo[1], hi[1], h)
+    U, V = np.meshgrid(us, vs, indexing="ij")
+    cols = np.column_stack((U.ravel(), V.ravel()))
+    open_vol = 0.0
+    max_depth = 0.0
+    for k in range(0, len(cols), 4000):
+        cc = cols[k:k + 4000]
+        P = (c + cc[:, None, 0:1] * e1 + cc[:, None, 1:2] * e2 + ws[None, :, None] * n)
+        flat = P.reshape(-1, 3)
+        intact = (g.intact_sdf(flat) < 0).reshape(len(cc), -1)
+        body = (g.sdf(flat) < 0).reshape(len(cc), -1)
+        cav = intact & ~body
+        above = np.cumsum(body, axis=1) > 0        # a body sample at or above (top down)
+        opn = cav & ~above
+        open_vol += float(opn.sum()) * h * h * dw
+        top_i = np.where(intact.any(axis=1), intact.argmax(axis=1), -1)
+        has = opn.any(axis=1) & (top_i >= 0)
+        if has.any():
+            low = opn.shape[1] - 1 - np.argmax(opn[:, ::-1], axis=1)
+            d = (low[has] - top_i[has] + 1) * dw
+            max_depth = max(max_depth, float(d.max()))
+    out.update({"volume": open_vol, "max_depth": max_depth,
+                "undermined_volume": gt["volume_m3"] - open_vol})
+    # bed area: wound triangles seen from outside along n through the opening
+    out["bed_area"] = _visible_wound_area(sc, wound, n)
+    return out
+
+
+def _visible_wound_area(sc, wound, n) -> float:
+    import open3d as o3d
+
+    rs = o3d.t.geometry.RaycastingScene()
+    for m in sc.meshes:
+        if m.role in ("subject", "wound"):
+            rs.add_triangles(o3d.core.Tensor(m.vertices.astype(np.float32)),
+                             o3d.core.Tensor(m.triangles.astype(np.uint32)))
+    tri = wound.vertices[wound.triangles]
+    cen = tri.mean(axis=1)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    start = cen + 0.2 * n
+    rays = np.hstack((start, np.tile(-n, (len(cen), 1)))).astype(np.float32)
+    t = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    seen = np.abs(t - 0.2) < 1e-4
+    return float(area[seen].sum())
+
+
+NAMES = ("opening_area_projected", "bed_area", "perimeter", "max_depth", "volume")
+TARGETS = {"opening_area_projected": ("rel", 0.02), "bed_area": ("rel", 0.02),
+           "perimeter": ("rel", 0.02), "max_depth": ("abs", 0.0005), "volume": ("rel", 0.05)}
+
+
+def measure_case(run_dir: Path, scene_dir: Path) -> dict:
+    from surfcli.runs import layout
+    from surfcli.runs.rundir import RunDir
+    from surfcli.stages import measure
+
+    t0 = time.perf_counter()
+    res = measure.run(RunDir(run_dir), measure.Config(figure=True))
+    secs = time.perf_counter() - t0
+    tr = truth(scene_dir)
+    q = res.body["measures"]
+    row = {"run": run_dir.name, "seconds": round(secs, 1), "complete": res.body["complete"]}
+    for name in NAMES + ("undermined_volume",):
+        v, t = q[name]["value"], tr[name]
+        row[name] = {"value": v, "truth": t, "error": v - t,
+                     "relative": (v - t) / t if t else None,
+                     "uncertainty": q[name]["uncertainty"]}
+    row["truth_all"] = {"wound_area_all": tr["wound_area_all"],
+                        "cavity_volume_all": tr["cavity_volume_all"]}
+    row["undermined_seen_share"] = (q["undermined_volume"]["value"] / tr["undermined_volume"]
+                                    if tr["undermined_volume"] > 1e-9 else None)
+    (run_dir / layout.MEASURE_DIR / "bench.json").write_text(json.dumps(row, indent=1))
+    return row
+
+
+def study(out: Path = OUT, sensors=("phoxi-m", "d435i")) -> list[dict]:
+    rows = []
+    for sensor in sensors:
+        for kind, seed in CASES:
+            run_dir = out / f"{kind}-s{seed}-{sensor}-n{seed}"
+            if not (run_dir / "nbv" / "final.ply").is_file():
+                continue
+            r = measure_case(run_dir, out / "scenes" / f"{kind}-s{seed}")
+            r["sensor"] = sensor
+            rows.append(r)
+            print(json.dumps({"run": r["run"], **{k: (round(r[k]["relative"] * 100, 2)
+                                                      if TARGETS[k][0] == "rel" else
+                                                      round(r[k]["error"] * 1000, 3))
+                                                  for k in NAMES},
+                              "undermined_seen": r["undermined_seen_share"]}), flush=True)
+    return rows
+
+
+def compare_study(out: Path = OUT) -> dict:
+    """--compare: the repeat recording with a rigid motion applied to it, and the smaller
+    wound."""
+    from surfcli.runs.clouds import Cloud, read_cloud, write_cloud
+    from surfcli.runs.rundir import RunDir
+    from surfcli.stages import measure
+
+    a = out / "wound-pressure-s0-phoxi-m-n0"
+    rep = out / "wound-pressure-s0-phoxi-m-n7"
+    moved = out / "wound-pressure-s0-phoxi-m-n7-moved"
+    c = read_cloud(rep / "nbv" / "final.ply")
+    ang = np.radians(25.0)                   # the patient turned 25 deg and moved 6 cm
+    R = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+    moved.mkdir(parents=True, exist_ok=True)
+    write_cloud(moved / "moved.ply", Cloud(c.points @ R.T + [0.06, -0.03, 0.01], c.colors))
+    measure.run(RunDir(a), measure.Config(figure=False))
+    measure.run(RunDir(moved), measure.Config(input=str(moved / "moved.ply"), figure=False))
+    r1 = measure.run(RunDir(moved), measure.Config(compare=(str(a), str(moved)))).body
+    small = out / "wound-pressure-s0-small-phoxi-m-n0"
+    measure.run(RunDir(small), measure.Config(figure=False))
+    r2 = measure.run(RunDir(small), measure.Config(compare=(str(a), str(small)))).body
+    ta, ts = truth(out / "scenes" / "wound-pressure-s0"), truth(out / "scenes" /
+                                                                "wound-pressure-s0-small")
+    return {"repeat_moved": r1, "small": r2,
+            "small_truth_change": {k: ts[k] - ta[k] for k in NAMES}}
+
+
+def run() -> list[dict]:
+    rows = []
+    for r in study():
+        for k in NAMES:
+            kind, tol = TARGETS[k]
+            if kind == "rel":
+                rows.append({"name": f"{r['run']} {k} error", "unit": "%",
+                             "value": round(100 * r[k]["relative"], 2),
+                             "target": f"|e| <= {100 * tol:g}" if r["sensor"] == "phoxi-m"
+                             else "reported"})
+            else:
+                rows.append({"name": f"{r['run']} {k} error", "unit": "mm",
+                             "value": round(1000 * r[k]["error"], 3),
+                             "target": f"|e| <= {1000 * tol:g}" if r["sensor"] == "phoxi-m"
+                             else "reported"})
+        rows.append({"name": f"{r['run']} undermined volume seen", "unit": "share",
+                     "value": r["undermined_seen_share"] if r["undermined_seen_share"] is not
+                     None else "-", "note": "measured lower bound / true undermined volume"})
+    return rows
+
+
+if __name__ == "__main__" and "--study" in sys.argv:
+    sens = ("phoxi-m",) if "--phoxi" in sys.argv else ("phoxi-m", "d435i")
+    study(sensors=sens)
+if __name__ == "__main__" and "--compare" in sys.argv:
+    print(json.dumps(compare_study(), indent=1, default=str))

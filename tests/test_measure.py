@@ -238,3 +238,51 @@ def test_cli_json_is_measure_json_and_bad_inputs(tmp_path):
     # --compare needs two runs
     r = _cli(run, "--compare")
     assert r.returncode == 2
+
+
+def _bumpy(pts):
+    """Skin bumps 38-45 mm from the wound (outside the 15 mm skin-model ring, inside the
+    60 mm registration ring) so that a rigid motion between visits is observable."""
+    x, y = pts[:, 0], pts[:, 1]
+    z = pts[:, 2].copy()
+    for cx, cy, amp in ((0.040, 0.010, 0.004), (-0.015, 0.041, 0.003), (-0.030, -0.032, 0.005)):
+        z += amp * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * 0.004 ** 2))
+    return np.column_stack((x, y, z))
+
+
+def test_compare_repeat_with_motion_and_shrunk_wound(tmp_path):
+    from surfcli.runs.rundir import RunDir
+    from surfcli.stages import measure as stage
+
+    def visit(name, pts, col):
+        d = tmp_path / name
+        f = _write_cloud(tmp_path / f"{name}.ply", pts, col)
+        stage.run(RunDir(d), stage.Config(input=str(f), figure=False))
+        return d
+
+    pa, ca, ta = cap_cloud(noise=0.0001, seed=1)
+    a = visit("a", _bumpy(pa), ca)
+    # the same wound, other noise, the patient turned by 30 deg and moved
+    pb, cb, _ = cap_cloud(noise=0.0001, seed=2)
+    ang = np.radians(30)
+    R = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+    t = np.array([0.05, -0.02, 0.01])
+    b = visit("b", _bumpy(pb) @ R.T + t, cb)
+    res = stage.run(RunDir(b), stage.Config(compare=(str(a), str(b))))
+    body = json.loads((b / "measure" / "compare.json").read_text())
+    assert res.body == body and body["schema"] == "surfcli/measure-compare@1"
+    reg = body["registration"]
+    assert reg["ok"] and reg["rotation_deg"] == pytest.approx(30, abs=1.0)
+    T = np.asarray(reg["dst_T_src"])
+    assert np.allclose(T[:3, :3], R.T, atol=0.02) and np.allclose(T[:3, 3], -R.T @ t, atol=1e-3)
+    for name, c in body["changes"].items():
+        assert abs(c["change"]) <= c["uncertainty"], (name, c)
+    assert (b / "measure" / "difference.ply").is_file()
+    # a wound shrunk from 20 to 18 mm radius (same depth): the change recovered within 5 %
+    pc, cc, tc = cap_cloud(a=0.018, noise=0.0001, seed=3)
+    c_dir = visit("c", _bumpy(pc), cc)
+    stage.run(RunDir(c_dir), stage.Config(compare=(str(a), str(c_dir))))
+    ch = json.loads((c_dir / "measure" / "compare.json").read_text())["changes"]
+    for name in ("opening_area", "volume", "perimeter", "bed_area"):
+        want = tc[name] - ta[name]
+        assert ch[name]["change"] == pytest.approx(want, rel=0.05), name

@@ -326,7 +326,7 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
 
     a_bed = area_factor(np.where(mask, top, S))   # tissue shares' weights
     a_skin = area_factor(S)
-    bed_area = _bed_area(uvh_k, grid, mask, region, A_plan, sigma_h, spacing)
+    bed_area, bed_gap = _bed_area(uvh_k, grid, mask, region, A_plan, sigma_h, spacing)
     A_poly = rimlib.polygon_area(rim_uv)
     opening_area = A_poly * float(a_skin[mask].mean())
     c3 = rim_xyz - rim_xyz.mean(axis=0)
@@ -362,12 +362,17 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     else:
         und_vol = und_area = und_ext = 0.0
 
-    # uncertainties
-    dr = cfg.rim_sigma_spacing * max(spacing, px)
+    # uncertainties; the rim's: its stated floor, or twice its roughness (RMS distance of
+    # the lightly smoothed rim from the smoothed one), whichever is larger
+    jitter = (float(np.sqrt(np.mean(np.sum((rim_uv_rough - rim_uv) ** 2, axis=1))))
+              if rim is None else 0.0)   # both smoothed from one resampling: same samples
+    dr = max(cfg.rim_sigma_spacing * max(spacing, px), 2.0 * jitter)
     unseen = 1.0 - seen_bed
-    u_perim = 2 * np.pi * dr + abs(rough_perimeter - perimeter)
+    u_perim = 2 * np.pi * dr + 1.5 * abs(rough_perimeter - perimeter)
     u_open = perimeter * dr
-    u_bed = perimeter * dr * max(1.0, bed_area / max(opening_area, 1e-12)) + unseen * bed_area
+    u_bed = (perimeter * dr * max(1.0, bed_area / max(opening_area, 1e-12)) + bed_gap
+             + unseen * bed_area)
+    seen_bed_area = seen_bed * (1.0 - bed_gap / bed_area) if bed_area > 0 else seen_bed
     u_vol = A_plan * sigma_h + perimeter * dr * max(mean_depth, 0.0) * 0.5 + unseen * volume
     u_maxd = 2.0 * sigma_h + px
     u_meand = sigma_h + u_vol / A_plan
@@ -379,13 +384,13 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
                            "surface)"),
         "opening_area_projected": _m(opening_proj, "m2", u_open, rim_seen,
                                      "area enclosed by the rim projected on its best-fit plane"),
-        "bed_area": _m(bed_area, "m2", u_bed, seen_bed,
+        "bed_area": _m(bed_area, "m2", u_bed, seen_bed_area,
                        "area of the recorded wound surface inside the rim, seen along the "
                        "skin normal (walls included)"),
-        "length": _m(length, "m", 2 * dr, rim_seen,
+        "length": _m(length, "m", 3 * dr, rim_seen,
                      "longest extent of the rim" + (" along the body axis" if axis_used
                                                     else " (the body axis is unknown)")),
-        "width": _m(width, "m", 2 * dr, rim_seen, "extent of the rim perpendicular to the "
+        "width": _m(width, "m", 3 * dr, rim_seen, "extent of the rim perpendicular to the "
                                                  "length, in the rim's plane"),
         "max_depth": _m(max_depth, "m", u_maxd, seen_bed,
                         "largest depth of the recorded bed below the skin model, along the "
@@ -398,9 +403,11 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
         "undermined_volume": _m(und_vol, "m3", und_vol + und_area * 2 * sigma_h, None,
                                 "lower bound: in each plan-view column beyond the rim, between "
                                 "the highest and lowest wound surface seen under the skin"),
-        "undermining_extent": _m(und_ext, "m", dr if und_ext > 0 else 0.0, None,
+        "undermining_extent": _m(und_ext, "m", und_ext + dr if und_ext > 0 else 0.0, None,
                                  "farthest wound surface seen under the skin beyond the rim, "
-                                 "measured in the plane from the rim"),
+                                 "measured in the plane from the rim (a lower bound: what no "
+                                 "view saw into is not counted; the uncertainty is the "
+                                 "value itself)"),
     }
     # tissue shares of the seen bed area
     weights = a_bed * A_px
@@ -482,7 +489,7 @@ def _bed_area(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> float:
     sel = region & (grid.top_index >= 0)
     p = uvh[grid.top_index[sel]].copy()
     if len(p) < 3:
-        return float("nan")
+        return float("nan"), float("nan")
     pairs = cKDTree(p[:, :2]).query_pairs(2.5 * spacing, output_type="ndarray")
     if len(pairs) and sigma_h > 0:
         i, j = pairs[:, 0], pairs[:, 1]
@@ -502,7 +509,13 @@ def _bed_area(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> float:
     tp = t[:, :, :2]
     plan = 0.5 * np.abs((tp[:, 1, 0] - tp[:, 0, 0]) * (tp[:, 2, 1] - tp[:, 0, 1])
                         - (tp[:, 1, 1] - tp[:, 0, 1]) * (tp[:, 2, 0] - tp[:, 0, 0]))
-    return float(area.sum() * A_plan / max(plan.sum(), 1e-12))
+    scale = A_plan / max(plan.sum(), 1e-12)
+    # a triangle whose centre lies farther than two spacings from every recorded point
+    # spans surface nothing was recorded on (an unseen wall); a seen wall's points lie
+    # along its triangles (only their tops are vertices)
+    d, _ = cKDTree(uvh).query(t.mean(axis=1), workers=-1)
+    gap = d > 2 * spacing
+    return float(area.sum() * scale), float(area[gap].sum() * scale)
 
 
 def _skin_on_region(skin, grid, region) -> np.ndarray:

@@ -9,9 +9,9 @@ from the phantom's own geometry (``_truth``), not from the measurement's method:
 - opening area: the generator's (the rim polyline's area on its best-fit plane);
 - perimeter: the length of the generator's rim polyline after the same 1 mm resampling and
   Gaussian smoothing the measurement applies (the surface-nets rim zig-zags on its grid);
-- bed area: the wound mesh's area that is seen from outside along the skin normal through
-  the opening (its triangles hit first by a ray along -n; Open3D ray casting): the part of
-  the wound surface a view through the opening can see. The whole wound area (with the
+- bed area: the wound mesh's area seen from a point 25 cm above the opening's centre (the
+  ray from each triangle to it unobstructed; Open3D ray casting): the part of the wound
+  surface a view through the opening can see. The whole wound area (with the
   undermined pocket, the tunnel and overhung walls) is reported beside it;
 - max depth, volume: the cavity (inside the intact body, outside the wounded one, from the
   generator's signed-distance functions) sampled on a grid in the measurement's frame
@@ -151,11 +151,14 @@ def truth(scene_dir: Path, h: float = 0.0005, dw: float = 0.00025) -> dict:
     out.update({"volume": open_vol, "max_depth": max_depth,
                 "undermined_volume": gt["volume_m3"] - open_vol})
     # bed area: wound triangles seen from outside along n through the opening
-    out["bed_area"] = _visible_wound_area(sc, wound, n)
+    out["bed_area"] = _visible_wound_area(sc, wound, c, n)
     return out
 
 
-def _visible_wound_area(sc, wound, n) -> float:
+def _visible_wound_area(sc, wound, c, n) -> float:
+    """Area of the wound triangles seen from a viewpoint 25 cm above the opening's centre
+    (the ray from each triangle's centre to it is unobstructed): the wound surface that a
+    view through the opening sees; the undermined pocket and the tunnel are hidden."""
     import open3d as o3d
 
     rs = o3d.t.geometry.RaycastingScene()
@@ -166,10 +169,14 @@ def _visible_wound_area(sc, wound, n) -> float:
     tri = wound.vertices[wound.triangles]
     cen = tri.mean(axis=1)
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    start = cen + 0.2 * n
-    rays = np.hstack((start, np.tile(-n, (len(cen), 1)))).astype(np.float32)
+    eye = c + 0.25 * n
+    d = eye - cen
+    dist = np.linalg.norm(d, axis=1)
+    d /= dist[:, None]
+    start = cen + 2e-4 * d
+    rays = np.hstack((start, d)).astype(np.float32)
     t = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    seen = np.abs(t - 0.2) < 1e-4
+    seen = ~np.isfinite(t) | (t >= dist - 2e-4)
     return float(area[seen].sum())
 
 

@@ -18,6 +18,7 @@ LAYERS = [
     {"rig"},
     {"io", "registration", "evaluation"},
     {"rus", "nbv"},
+    {"measure"},
     {"report"},
     {"stages"},
     {"jobs"},

@@ -13,33 +13,10 @@ registration places the difference map and is reported with its checks.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from surfcli.errors import InputError
 
-
-def _load_visit(run_dir: str):
-    from surfcli.runs import layout
-    from surfcli.runs.jsonio import read_json
-    from surfcli.runs.rundir import RunDir
-    from surfcli.stages.measure import read_surface
-
-    run = RunDir(run_dir)
-    mj = run.path(layout.MEASURE_JSON)
-    if not mj.is_file():
-        raise InputError(f"{run_dir}: no {layout.MEASURE_JSON}",
-                         hint=f"run 'surfcli measure {run_dir}' first")
-    body = read_json(mj, "measure", 1)
-    rim = np.asarray(read_json(run.path(layout.MEASURE_RIM), "measure-rim", 1)["points"], float)
-    src = Path(body["input"])
-    src = src if src.is_absolute() else run.root / src
-    pts, cols, _, _ = read_surface(src, "m")   # measure.json's input is in metres
-    return run, body, rim, pts, src
-
-
-def _skin_and_bed(points: np.ndarray, rim: np.ndarray, frame: dict, inner: float, outer: float):
+def skin_and_bed(points: np.ndarray, rim: np.ndarray, frame: dict, inner: float, outer: float):
     """Masks (n,) of the periwound skin (inner..outer outside the rim, in the plane) and
     the bed (inside the rim)."""
     from matplotlib.path import Path as MplPath
@@ -93,97 +70,3 @@ def register_skin(src: np.ndarray, dst: np.ndarray, src_frame: dict, dst_frame: 
     return {"ok": True, "dst_T_src": T, "rmse_m": float(r.inlier_rmse),
             "fitness": float(r.fitness), "start_turn_deg": 360.0 * k / starts,
             "rotation_deg": ang, "translation_m": float(np.linalg.norm(T[:3, 3]))}
-
-
-def compare_runs(config):
-    """The ``measure --compare`` stage body: see the module docstring."""
-    import json
-
-    from surfcli.runs import layout
-    from surfcli.runs.clouds import Cloud, write_cloud
-    from surfcli.runs.jsonio import write_json
-    from surfcli.stages.result import StageResult
-
-    a_dir, b_dir = config.compare
-    if Path(a_dir).resolve() == Path(b_dir).resolve():
-        raise InputError("--compare needs two different runs")
-    run_a, body_a, rim_a, pts_a, src_a = _load_visit(a_dir)
-    run_b, body_b, rim_b, pts_b, src_b = _load_visit(b_dir)
-    inner = config.measure.ring_inner_mm / 1000
-    skin_a, bed_a = _skin_and_bed(pts_a, rim_a, body_a["frame"], inner, 0.06)
-    skin_b, bed_b = _skin_and_bed(pts_b, rim_b, body_b["frame"], inner, 0.06)
-    if skin_a.sum() < 100 or skin_b.sum() < 100:
-        from surfcli.errors import NoAnswerError
-
-        raise NoAnswerError("compare failed: too little periwound skin recorded to register "
-                            "the visits")
-    rng = np.random.default_rng(config.measure.seed)
-
-    def sample(p, k=10000):
-        return p if len(p) <= k else p[rng.choice(len(p), k, replace=False)]
-
-    reg = register_skin(sample(pts_b[skin_b]), sample(pts_a[skin_a]), body_b["frame"],
-                        body_a["frame"])
-    changes = {}
-    for name, qa in body_a["measures"].items():
-        qb = body_b["measures"].get(name)
-        if qb is None or qa["value"] is None or qb["value"] is None:
-            continue
-        changes[name] = {"a": qa["value"], "b": qb["value"], "change": qb["value"] - qa["value"],
-                         "relative": ((qb["value"] - qa["value"]) / qa["value"]
-                                      if qa["value"] else None),
-                         "uncertainty": float(np.hypot(qa["uncertainty"], qb["uncertainty"])),
-                         "unit": qa["unit"]}
-    files = []
-    run_b.ensure()
-    registration = {k: v for k, v in reg.items()}
-    registration["method"] = ("point-to-plane ICP (Open3D) of visit b's periwound skin "
-                              f"({config.measure.ring_inner_mm:g}-60 mm outside its rim) onto "
-                              "visit a's, 12 starts about the matched skin normals; lowest "
-                              "RMS residual with at least half the points within 4 mm")
-    with run_b.record("measure", {"compare": [str(a_dir), str(b_dir)]},
-                      seed=config.measure.seed) as r:
-        for p in (run_a.path(layout.MEASURE_JSON), run_b.path(layout.MEASURE_JSON), src_a,
-                  src_b):
-            r.input(p)
-        if reg["ok"]:
-            from scipy.spatial import cKDTree
-
-            T = reg["dst_T_src"]
-            bed = pts_b[bed_b] @ T[:3, :3].T + T[:3, 3]
-            ref = pts_a[bed_a] if bed_a.sum() >= 10 else pts_a
-            d, i = cKDTree(ref).query(bed, workers=-1)
-            n = np.asarray(body_a["frame"]["normal"], float)
-            signed = (bed - ref[i]) @ n    # + : visit b's bed lies higher (filling in)
-            lim = max(float(np.percentile(np.abs(signed), 98)), 1e-4)
-            t = np.clip(0.5 + 0.5 * signed / lim, 0, 1)
-            col = np.column_stack((t, 0.3 * np.ones_like(t), 1 - t))
-            files.append(write_cloud(run_b.path(layout.MEASURE_DIFFERENCE), Cloud(
-                bed, col, attributes={"signed_distance_m": signed.astype(np.float32),
-                                      "nearest_m": d.astype(np.float32)})))
-            registration["difference"] = {
-                "file": layout.MEASURE_DIFFERENCE, "frame": "visit a's input",
-                "mean_signed_m": float(np.mean(signed)),
-                "median_abs_m": float(np.median(np.abs(signed))),
-                "note": "visit b's bed points registered to visit a, signed distance to a's "
-                        "nearest bed point along a's skin normal (+: b higher, filling in)"}
-        out = write_json(run_b.path(layout.MEASURE_COMPARE_JSON), "measure-compare", 1, {
-            "a": str(a_dir), "b": str(b_dir), "registration": registration,
-            "changes": changes})
-        files.append(out)
-        for f in files:
-            r.output(f)
-        r.results["registration_ok"] = bool(reg["ok"])
-    body = json.loads(out.read_text())
-    rows = [("registration", (f"rmse {reg['rmse_m'] * 1000:.2f} mm, fitness "
-                              f"{reg['fitness']:.2f}, turn {reg['rotation_deg']:.1f} deg")
-             if reg["ok"] else f"failed: {reg['why']}")]
-    for name in ("opening_area", "bed_area", "volume", "max_depth", "perimeter"):
-        if name in changes:
-            c = changes[name]
-            rows.append((name, f"{c['a']:.4g} -> {c['b']:.4g} ({c['change']:+.3g} ± "
-                               f"{c['uncertainty']:.2g} {c['unit']})"))
-    rows.append(("file", out))
-    warnings = [] if reg["ok"] else [f"registration failed: {reg['why']}"]
-    return StageResult("measure", out, body, f"measure --compare {a_dir} {b_dir}", rows,
-                       files=files, warnings=warnings)

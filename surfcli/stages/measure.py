@@ -17,8 +17,6 @@ from surfcli.measure.wound import MeasureConfig
 from surfcli.stages.result import StageResult
 
 RIM_SOURCES = ("auto", "colour", "mask", "polyline")
-MESH_SUFFIXES = (".obj", ".stl", ".off", ".glb", ".gltf")
-"""Always meshes; a ``.ply`` is a mesh when it has faces."""
 
 
 @dataclass
@@ -64,14 +62,13 @@ def run(run, config: Config) -> StageResult:
     from surfcli import console
     from surfcli.errors import InputError
     from surfcli.measure import rim as rimlib
+    from surfcli.measure.surface import read_surface
     from surfcli.measure.wound import measure_wound
     from surfcli.runs import layout
     from surfcli.runs.jsonio import write_json
 
     if config.compare is not None:
-        from surfcli.measure.compare import compare_runs
-
-        return compare_runs(config)
+        return _compare(config)
     cfg = config.measure
     _check(config)
     if config.input is None:
@@ -203,77 +200,6 @@ def _check(config: Config) -> None:
             raise InputError("--body-axis must be three finite numbers, not all zero")
 
 
-def read_surface(path, units: str = "m", spacing_mm: float = 0.5, seed: int = 0):
-    """Points, colours (or None), per-point attributes and ``"cloud"``/``"mesh"`` of a cloud
-    file or a mesh file (sampled uniformly by area at ``spacing_mm``, colours interpolated).
-
-    Raises
-    ------
-    InputError
-        Missing, unreadable or empty file, a unit that does not fit the data.
-    """
-    from pathlib import Path
-
-    import numpy as np
-
-    from surfcli.errors import InputError
-    from surfcli.runs.clouds import UNITS, Cloud, check_cloud, read_cloud
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    suffix = path.suffix.lower()
-    is_mesh = suffix in MESH_SUFFIXES or (suffix == ".ply" and _ply_has_faces(path))
-    if not is_mesh:
-        c = read_cloud(path, min_points=100, units=units)
-        return c.points, c.colors, c.attributes, "cloud"
-    import open3d as o3d
-
-    from surfcli.stdio import native_stdout_to_stderr
-
-    if suffix == ".ply":
-        from surfcli.runs.ply import check_ply
-
-        check_ply(path)
-    with native_stdout_to_stderr():
-        mesh = o3d.io.read_triangle_mesh(str(path))
-    V = np.asarray(mesh.vertices, float) * UNITS.get(units, 1.0)
-    T = np.asarray(mesh.triangles, np.int64)
-    if len(V) == 0 or len(T) == 0:
-        raise InputError(f"{path}: no triangles in the mesh")
-    if not np.all(np.isfinite(V)):
-        raise InputError(f"{path}: mesh has non-finite vertices")
-    cols = np.asarray(mesh.vertex_colors, float) if mesh.has_vertex_colors() else None
-    tri = V[T]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    total = float(area.sum())
-    if not total > 0:
-        raise InputError(f"{path}: the mesh has no area")
-    n = int(min(3_000_000, max(1000, np.ceil(total / (spacing_mm / 1000) ** 2))))
-    rng = np.random.default_rng(seed)
-    k = rng.choice(len(T), n, p=area / total)
-    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
-    w = np.column_stack((1 - r1, r1 * (1 - r2), r1 * r2))
-    pts = np.einsum("nk,nkd->nd", w, tri[k])
-    col = None if cols is None else np.einsum("nk,nkd->nd", w, cols[T[k]])
-    c = check_cloud(Cloud(pts, col), str(path), 100, "m")
-    return c.points, c.colors, {}, "mesh"
-
-
-def _ply_has_faces(path) -> bool:
-    with open(path, "rb") as f:
-        head = f.read(4096)
-    end = head.find(b"end_header")
-    for line in head[:end if end >= 0 else None].decode("ascii", "replace").splitlines():
-        w = line.split()
-        if len(w) >= 3 and w[0] == "element" and w[1] == "face":
-            try:
-                return int(w[2]) > 0
-            except ValueError:
-                return False
-    return False
-
-
 def _ground_truth(scene: str, measures: dict) -> dict:
     """The phantom generator's ground truth beside the matching measures (relative error)."""
     from pathlib import Path
@@ -301,3 +227,128 @@ def _ground_truth(scene: str, measures: dict) -> dict:
                    "for wound-pressure and wound-venous; bench/bench_measure.py computes the "
                    "matching truths")
     return out
+
+
+def _load_visit(run_dir: str):
+    """A measured visit: its run, measure.json body, rim (k, 3), input points and path."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from surfcli.errors import InputError
+    from surfcli.runs import layout
+    from surfcli.runs.jsonio import read_json
+    from surfcli.runs.rundir import RunDir
+    from surfcli.measure.surface import read_surface
+
+    run = RunDir(run_dir)
+    mj = run.path(layout.MEASURE_JSON)
+    if not mj.is_file():
+        raise InputError(f"{run_dir}: no {layout.MEASURE_JSON}",
+                         hint=f"run 'surfcli measure {run_dir}' first")
+    body = read_json(mj, "measure", 1)
+    rim = np.asarray(read_json(run.path(layout.MEASURE_RIM), "measure-rim", 1)["points"], float)
+    src = Path(body["input"])
+    src = src if src.is_absolute() else run.root / src
+    pts, cols, _, _ = read_surface(src, "m")   # measure.json's input is in metres
+    return run, body, rim, pts, src
+
+
+def _compare(config) -> StageResult:
+    """Two visits (``surfcli.measure.compare``): register, changes, difference cloud;
+    writes the second visit's measure/compare.json and difference.ply."""
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    from surfcli.errors import InputError
+    from surfcli.measure.compare import register_skin, skin_and_bed
+
+    from surfcli.runs import layout
+    from surfcli.runs.clouds import Cloud, write_cloud
+    from surfcli.runs.jsonio import write_json
+
+    a_dir, b_dir = config.compare
+    if Path(a_dir).resolve() == Path(b_dir).resolve():
+        raise InputError("--compare needs two different runs")
+    run_a, body_a, rim_a, pts_a, src_a = _load_visit(a_dir)
+    run_b, body_b, rim_b, pts_b, src_b = _load_visit(b_dir)
+    inner = config.measure.ring_inner_mm / 1000
+    skin_a, bed_a = skin_and_bed(pts_a, rim_a, body_a["frame"], inner, 0.06)
+    skin_b, bed_b = skin_and_bed(pts_b, rim_b, body_b["frame"], inner, 0.06)
+    if skin_a.sum() < 100 or skin_b.sum() < 100:
+        from surfcli.errors import NoAnswerError
+
+        raise NoAnswerError("compare failed: too little periwound skin recorded to register "
+                            "the visits")
+    rng = np.random.default_rng(config.measure.seed)
+
+    def sample(p, k=10000):
+        return p if len(p) <= k else p[rng.choice(len(p), k, replace=False)]
+
+    reg = register_skin(sample(pts_b[skin_b]), sample(pts_a[skin_a]), body_b["frame"],
+                        body_a["frame"])
+    changes = {}
+    for name, qa in body_a["measures"].items():
+        qb = body_b["measures"].get(name)
+        if qb is None or qa["value"] is None or qb["value"] is None:
+            continue
+        changes[name] = {"a": qa["value"], "b": qb["value"], "change": qb["value"] - qa["value"],
+                         "relative": ((qb["value"] - qa["value"]) / qa["value"]
+                                      if qa["value"] else None),
+                         "uncertainty": float(np.hypot(qa["uncertainty"], qb["uncertainty"])),
+                         "unit": qa["unit"]}
+    files = []
+    run_b.ensure()
+    registration = {k: v for k, v in reg.items()}
+    registration["method"] = ("point-to-plane ICP (Open3D) of visit b's periwound skin "
+                              f"({config.measure.ring_inner_mm:g}-60 mm outside its rim) onto "
+                              "visit a's, 12 starts about the matched skin normals; lowest "
+                              "RMS residual with at least half the points within 4 mm")
+    with run_b.record("measure", {"compare": [str(a_dir), str(b_dir)]},
+                      seed=config.measure.seed) as r:
+        for p in (run_a.path(layout.MEASURE_JSON), run_b.path(layout.MEASURE_JSON), src_a,
+                  src_b):
+            r.input(p)
+        if reg["ok"]:
+            from scipy.spatial import cKDTree
+
+            T = reg["dst_T_src"]
+            bed = pts_b[bed_b] @ T[:3, :3].T + T[:3, 3]
+            ref = pts_a[bed_a] if bed_a.sum() >= 10 else pts_a
+            d, i = cKDTree(ref).query(bed, workers=-1)
+            n = np.asarray(body_a["frame"]["normal"], float)
+            signed = (bed - ref[i]) @ n    # + : visit b's bed lies higher (filling in)
+            lim = max(float(np.percentile(np.abs(signed), 98)), 1e-4)
+            t = np.clip(0.5 + 0.5 * signed / lim, 0, 1)
+            col = np.column_stack((t, 0.3 * np.ones_like(t), 1 - t))
+            files.append(write_cloud(run_b.path(layout.MEASURE_DIFFERENCE), Cloud(
+                bed, col, attributes={"signed_distance_m": signed.astype(np.float32),
+                                      "nearest_m": d.astype(np.float32)})))
+            registration["difference"] = {
+                "file": layout.MEASURE_DIFFERENCE, "frame": "visit a's input",
+                "mean_signed_m": float(np.mean(signed)),
+                "median_abs_m": float(np.median(np.abs(signed))),
+                "note": "visit b's bed points registered to visit a, signed distance to a's "
+                        "nearest bed point along a's skin normal (+: b higher, filling in)"}
+        out = write_json(run_b.path(layout.MEASURE_COMPARE_JSON), "measure-compare", 1, {
+            "a": str(a_dir), "b": str(b_dir), "registration": registration,
+            "changes": changes})
+        files.append(out)
+        for f in files:
+            r.output(f)
+        r.results["registration_ok"] = bool(reg["ok"])
+    body = json.loads(out.read_text())
+    rows = [("registration", (f"rmse {reg['rmse_m'] * 1000:.2f} mm, fitness "
+                              f"{reg['fitness']:.2f}, turn {reg['rotation_deg']:.1f} deg")
+             if reg["ok"] else f"failed: {reg['why']}")]
+    for name in ("opening_area", "bed_area", "volume", "max_depth", "perimeter"):
+        if name in changes:
+            c = changes[name]
+            rows.append((name, f"{c['a']:.4g} -> {c['b']:.4g} ({c['change']:+.3g} ± "
+                               f"{c['uncertainty']:.2g} {c['unit']})"))
+    rows.append(("file", out))
+    warnings = [] if reg["ok"] else [f"registration failed: {reg['why']}"]
+    return StageResult("measure", out, body, f"measure --compare {a_dir} {b_dir}", rows,
+                       files=files, warnings=warnings)

@@ -280,3 +280,11 @@ if __name__ == "__main__" and "--study" in sys.argv:
     study(sensors=sens)
 if __name__ == "__main__" and "--compare" in sys.argv:
     print(json.dumps(compare_study(), indent=1, default=str))
+if __name__ == "__main__" and "--case" in sys.argv:
+    # one case: --case KIND SEED SENSOR
+    k, sd, sn = sys.argv[sys.argv.index("--case") + 1:][:3]
+    r = measure_case(OUT / f"{k}-s{sd}-{sn}-n{sd}", OUT / "scenes" / f"{k}-s{sd}")
+    print(json.dumps({"run": r["run"], **{n: (round(r[n]["relative"] * 100, 2)
+                                              if TARGETS[n][0] == "rel" else
+                                              round(r[n]["error"] * 1000, 3)) for n in NAMES},
+                      "undermined_seen": r["undermined_seen_share"]}), flush=True)

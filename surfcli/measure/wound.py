@@ -208,23 +208,22 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
                                    workers=-1)
         ring_pts = points[skin_idx[(d >= inner) & (d <= outer)]]
     else:
-        wpts = rim
-        d, _ = cKDTree(rim).query(points, distance_upper_bound=outer + 1e-3, workers=-1)
-        ring_pts = points[(d >= inner) & (d <= outer)]
-        # the points the rim encloses, seen along its own plane's normal: the bed, which
-        # orients the skin normal (the bed lies below the skin)
+        # the points the rim encloses, seen along its own plane's normal, are the bed (it
+        # orients the skin normal); the ring is outside the rim in that plane
         from matplotlib.path import Path as MplPath
 
+        d, _ = cKDTree(rim).query(points, distance_upper_bound=outer + 1e-3, workers=-1)
         rc = rim.mean(axis=0)
         _, _, rvt = np.linalg.svd(rim - rc, full_matrices=False)
         near = np.flatnonzero(d <= outer)
         inside = MplPath((rim - rc) @ rvt[:2].T).contains_points((points[near] - rc) @ rvt[:2].T)
+        ring_pts = points[near[~inside & (d[near] >= inner)]]
         below = points[near[inside]]
         wpts = below if len(below) > 10 else rim
     if len(ring_pts) < 50:
         raise NoAnswerError(f"rim not found: only {len(ring_pts)} skin points recorded "
                             f"{cfg.ring_inner_mm:g}-{cfg.ring_outer_mm:g} mm around the wound")
-    frame = PlanFrame.fit(ring_pts, wpts, body_axis)
+    frame = _oriented(PlanFrame.fit(ring_pts, wpts, body_axis), ring_pts, wpts)
     wuv = frame.to_uvh(wpts)
     margin = outer + 0.012
     lo = wuv[:, :2].min(axis=0) - margin
@@ -362,6 +361,23 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     else:
         und_vol = und_area = und_ext = 0.0
 
+    # the skin model's own sensitivity: a second spline on the inner half of the ring with
+    # less smoothing; how much depth and volume move is counted in their uncertainty (on a
+    # shallow wound the interpolated skin, not the noise, dominates)
+    ring2 = ring & (dist_out <= 0.5 * (inner + outer))
+    if ring2.sum() >= 50:
+        o2 = rng.permutation(int(ring2.sum()))[:cfg.tps_points]
+        uv2, h2 = grid.uv_of(ring2)[o2], grid.top[ring2][o2]
+        tps2 = RBFInterpolator(uv2 * 1000, h2 * 1000, kernel="thin_plate_spline",
+                               smoothing=cfg.tps_smoothing / 10, degree=1)
+        S2 = _skin_on_region(lambda q: tps2(np.asarray(q) * 1000) / 1000, grid, mask)
+        D2 = np.where(mask, S2 - top, np.nan)
+        dv_model = abs(float(np.nansum(D2)) * A_px - volume)
+        d2s = ndimage.gaussian_filter(np.where(mask, S2 - top, 0.0), sig_px) if sig_px > 0 \
+            else D2
+        dd_model = abs(float(d2s[sel].max()) - max_depth) if sel.any() else 0.0
+    else:
+        dv_model = dd_model = 0.0
     # uncertainties; the rim's: its stated floor, or twice its roughness (RMS distance of
     # the lightly smoothed rim from the smoothed one), whichever is larger
     jitter = (float(np.sqrt(np.mean(np.sum((rim_uv_rough - rim_uv) ** 2, axis=1))))
@@ -373,8 +389,9 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     u_bed = (perimeter * dr * max(1.0, bed_area / max(opening_area, 1e-12)) + bed_gap
              + unseen * bed_area)
     seen_bed_area = seen_bed * (1.0 - bed_gap / bed_area) if bed_area > 0 else seen_bed
-    u_vol = A_plan * sigma_h + perimeter * dr * max(mean_depth, 0.0) * 0.5 + unseen * volume
-    u_maxd = 2.0 * sigma_h + px
+    u_vol = (A_plan * sigma_h + perimeter * dr * max(mean_depth, 0.0) * 0.5 + unseen * volume
+             + dv_model)
+    u_maxd = 2.0 * sigma_h + px + dd_model
     u_meand = sigma_h + u_vol / A_plan
     meas = {
         "perimeter": _m(perimeter, "m", u_perim, rim_seen,
@@ -470,6 +487,25 @@ def _refine_rim(rim_uv, grid, region, step, cfg) -> np.ndarray:
     F = fill_nearest(np.where(known, F, 0.0), known)
     out = rimlib.refine_half_way(rim_uv, F, grid.u0, grid.v0, grid.px, min_contrast=0.02)
     return rimlib.resample_closed(out, step)
+
+
+def _oriented(frame, ring_pts: np.ndarray, wound_pts: np.ndarray):
+    """``frame`` with its normal out of the body: the wound lies below the skin around it.
+    On a convex limb the periwound ring's plane lies below a shallow wound's centre, so the
+    test is against a quadratic surface fitted to the ring (its curvature), not the plane."""
+    from surfcli.measure.planview import PlanFrame
+
+    r = frame.to_uvh(ring_pts)
+    w = frame.to_uvh(wound_pts)
+
+    def design(q):
+        u, v = q[:, 0], q[:, 1]
+        return np.column_stack((np.ones_like(u), u, v, u * u, u * v, v * v))
+
+    coef, *_ = np.linalg.lstsq(design(r), r[:, 2], rcond=None)
+    if np.mean(w[:, 2] - design(w) @ coef) <= 0:
+        return frame
+    return PlanFrame(frame.origin, frame.e1, -frame.e2, -frame.n)
 
 
 def _bed_area(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> float:

@@ -240,10 +240,10 @@ def compare_study(out: Path = OUT) -> dict:
     c = read_cloud(rep / "nbv" / "final.ply")
     ang = np.radians(25.0)                   # the patient turned 25 deg and moved 6 cm
     R = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
-    moved.mkdir(parents=True, exist_ok=True)
-    write_cloud(moved / "moved.ply", Cloud(c.points @ R.T + [0.06, -0.03, 0.01], c.colors))
+    moved_ply = out / "wound-pressure-s0-phoxi-m-n7-moved.ply"
+    write_cloud(moved_ply, Cloud(c.points @ R.T + [0.06, -0.03, 0.01], c.colors))
     measure.run(RunDir(a), measure.Config(figure=False))
-    measure.run(RunDir(moved), measure.Config(input=str(moved / "moved.ply"), figure=False))
+    measure.run(RunDir(moved), measure.Config(input=str(moved_ply), figure=False))
     r1 = measure.run(RunDir(moved), measure.Config(compare=(str(a), str(moved)))).body
     small = out / "wound-pressure-s0-small-phoxi-m-n0"
     measure.run(RunDir(small), measure.Config(figure=False))

@@ -207,6 +207,8 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
         d, _ = cKDTree(wpts).query(points[skin_idx], distance_upper_bound=outer + 1e-3,
                                    workers=-1)
         ring_pts = points[skin_idx[(d >= inner) & (d <= outer)]]
+        if len(ring_pts) < 50:
+            ring_pts = _ring_above(points[skin_idx], wpts, inner, outer)
     else:
         # the points the rim encloses, seen along its own plane's normal, are the bed (it
         # orients the skin normal); the ring is outside the rim in that plane
@@ -487,6 +489,26 @@ def _refine_rim(rim_uv, grid, region, step, cfg) -> np.ndarray:
     F = fill_nearest(np.where(known, F, 0.0), known)
     out = rimlib.refine_half_way(rim_uv, F, grid.u0, grid.v0, grid.px, min_contrast=0.02)
     return rimlib.resample_closed(out, step)
+
+
+def _ring_above(skin: np.ndarray, wpts: np.ndarray, inner: float, outer: float) -> np.ndarray:
+    """The periwound ring when the wound points seen are a deep bed with no skin near them
+    in 3D (a narrow opening over a deep cavity): skin points within ``inner``..``outer`` of
+    the patch in the plane of the patch's own best fit, above it."""
+    from scipy.spatial import cKDTree
+
+    c = wpts.mean(axis=0)
+    _, _, vt = np.linalg.svd(wpts - c, full_matrices=False)
+    n = vt[2]
+    w2 = (wpts - c) @ vt[:2].T
+    s2 = (skin - c) @ vt[:2].T
+    d, _ = cKDTree(w2).query(s2, distance_upper_bound=outer + 1e-3, workers=-1)
+    hs = (skin - c) @ n
+    for sign in (1.0, -1.0):   # the skin lies above the bed: try both sides of the plane
+        sel = (d >= inner) & (d <= outer) & (sign * hs > 0.002)
+        if sel.sum() >= 50:
+            return skin[sel]
+    return skin[:0]
 
 
 def _oriented(frame, ring_pts: np.ndarray, wound_pts: np.ndarray):

@@ -168,8 +168,9 @@ def test_stage_on_a_mesh_input(tmp_path):
     from surfcli.runs.rundir import RunDir
     from surfcli.stages import measure as stage
 
-    pts, col, truth = cap_cloud()
-    n = int(round(2 * HALF / STEP)) + 1
+    step = 0.001
+    pts, col, truth = cap_cloud(step=step)
+    n = int(round(2 * HALF / step)) + 1
     idx = np.arange(n * n).reshape(n, n)
     q = np.column_stack((idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(),
                          idx[:-1, 1:].ravel()))

@@ -68,6 +68,11 @@ REPEATS = {
     "surfcli usplan runs/b --rig hardware --rig-file rig.json --execute":
         "usplan's hardware path: the dry run",
     "surfcli localize runs/a --capture top --json | jq .start": "localize runs/a",
+    "surfcli measure runs/wound --json | jq .measures.volume": "measure runs/wound",
+    "surfcli measure runs/wound --input scan.ply --units mm --rim-file rim.txt":
+        "measure runs/wound (and this one measures it first)",
+    "surfcli measure --compare runs/visit1 runs/visit2":
+        "measure runs/wound (and this one measures two visits first)",
 }
 
 # (exit code, words the one-line error must contain)
@@ -167,9 +172,55 @@ def world(tmp_path_factory):
             if (PCL / src).is_file():
                 os.symlink(PCL / src, name)
         Path("rows.csv").write_text("id,job,sleep_s\nr0,noop,0\nr1,noop,0\n")
+        # runs/wound: a wound recording as nbv leaves it (nbv/final.ply), here the venous
+        # wound's surface sampled with its colours (an NBV run takes minutes)
+        _wound_run(Path("runs/wound"), scene, np.eye(4), seed=0)
     finally:
         os.chdir(cwd)
     return w
+
+
+def _wound_run(run: Path, scene, T, seed: int) -> None:
+    """A run whose ``nbv/final.ply`` is ``scene``'s skin and wound sampled with their colours
+    (400,000 points each), moved by ``T``."""
+    from surfcli.geometry.sampling import sample_mesh_uniform
+    from surfcli.runs.clouds import Cloud, write_cloud
+    from surfcli.runs.rundir import RunDir
+
+    pts, cols = [], []
+    for m in scene.meshes:
+        if m.role in ("subject", "wound"):
+            p, tri = sample_mesh_uniform(m.vertices, m.triangles, 400_000, seed=seed)
+            pts.append(p @ T[:3, :3].T + T[:3, 3])
+            cols.append(np.rint(m.vertex_colors[m.triangles[tri, 0]] * 255).astype(np.uint8))
+    RunDir(run).ensure()
+    (run / "nbv").mkdir()
+    write_cloud(run / "nbv/final.ply", Cloud(np.concatenate(pts), np.concatenate(cols)))
+
+
+def _measured(w: Path, example: str) -> None:
+    """What measure's --rim-file and --compare examples start from: the wound measured, its
+    cloud and rim exported in millimetres; a second visit, the patient turned and moved."""
+    from scipy.spatial.transform import Rotation
+
+    from surfcli.rig.sim.scene import load_scene
+    from surfcli.runs.clouds import Cloud, read_cloud, write_cloud
+
+    if "--rim-file" in example:
+        _ok("measure", "runs/wound")
+        c = read_cloud(w / "runs/wound/nbv/final.ply")
+        write_cloud(w / "scan.ply", Cloud(c.points * 1000.0, c.colors))
+        rim = np.asarray(json.loads((w / "runs/wound/measure/rim.json").read_text())["points"])
+        (w / "rim.txt").write_text("".join(f"{x:.4f} {y:.4f} {z:.4f}\n"
+                                           for x, y, z in rim * 1000.0))
+    if "--compare" in example:
+        shutil.copytree(w / "runs/wound", w / "runs/visit1")
+        _ok("measure", "runs/visit1")
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("z", 20, degrees=True).as_matrix()
+        T[:3, 3] = (0.03, -0.01, 0.005)
+        _wound_run(w / "runs/visit2", load_scene(w / "scenes/wound"), T, seed=1)
+        _ok("measure", "runs/visit2")
 
 
 def _hardware(example: str, w: Path, monkeypatch, peer) -> None:
@@ -211,6 +262,8 @@ def _given(example: str, w: Path) -> None:
     if words[1] in ("capture", "import", "sim"):
         target = words[words.index("--out") + 1] if words[1] == "sim" else words[2]
         shutil.rmtree(w / target, ignore_errors=True)
+    elif words[1] == "measure":
+        _measured(w, example)
     elif words[1] == "localize" and "--input" not in words and "--capture" not in words:
         for cap in (w / words[2] / "captures").iterdir():  # a run of one capture, the top frame
             if cap.name != "top":

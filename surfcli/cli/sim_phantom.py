@@ -20,7 +20,8 @@ from surfcli.stages.phantom import Config
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False),
               help="Scene folder to write (created; existing scene files replaced).")
 @click.option("--thigh-radius", type=float, help="leg: proximal thigh radius, m (0.085).")
-@click.option("--leg-length", type=float, help="leg: thigh length from the pubis, m (0.40).")
+@click.option("--leg-length", type=float, help="leg: thigh length from the pubis, m (0.40); "
+              "adult-leg: pubis to knee (0.55).")
 @click.option("--leg-spread", type=float,
               help="leg: gap between the thighs at the distal end, m (0.05).")
 @click.option("--torso-size", type=float, help="leg: hip width, m (0.36).")
@@ -37,11 +38,18 @@ from surfcli.stages.phantom import Config
               help="wound-*: wound extent, m (venous 0.05, pressure 0.09).")
 @click.option("--wound-depth", type=float,
               help="wound-*: depth below the skin, m (venous 0.004, pressure 0.03).")
+@click.option("--torso-width", type=float, help="adult-leg: hip width, m (0.44).")
+@click.option("--offset-x", "offset_x_m", type=float,
+              help="adult-leg: placement along the table (+ toward the feet), m (0).")
+@click.option("--offset-y", "offset_y_m", type=float,
+              help="adult-leg: placement across the table (+ = patient's left), m (0).")
 @json_option
 def phantom(kind, seed, out, thigh_radius, leg_length, leg_spread, torso_size, skin_tone,
-            occluders, radius, length, color, wound_size, wound_depth, as_json) -> None:
-    """Write the phantom KIND (leg, cylinder, wound-venous, wound-pressure) with its ground
-    truth (labels, vessel / wound polylines) and preview.png into --out; print the folder.
+            occluders, radius, length, color, wound_size, wound_depth, torso_width,
+            offset_x_m, offset_y_m, as_json) -> None:
+    """Write the phantom KIND (leg, adult-leg, cylinder, wound-venous, wound-pressure) with
+    its ground truth (labels, vessel / wound polylines) and preview.png into --out; print
+    the folder.
 
     See docs/phantoms.md for each phantom's shape, parameters and ground truth.
 
@@ -49,13 +57,15 @@ def phantom(kind, seed, out, thigh_radius, leg_length, leg_spread, torso_size, s
     Examples:
       surfcli sim phantom leg --out scenes/leg
       surfcli sim phantom wound-venous --seed 3 --out scenes/wound --json | jq .meshes
+      surfcli sim phantom adult-leg --leg-length 0.65 --offset-x 0.15 --out scenes/adult
     """
     from surfcli.stages import phantom as stage
 
     given = {"thigh_radius": thigh_radius, "leg_length": leg_length, "leg_spread": leg_spread,
              "torso_size": torso_size, "skin_tone": skin_tone,
              "occluders": tuple(occluders) or None, "radius": radius, "length": length,
-             "color": color, "wound_size": wound_size, "wound_depth": wound_depth}
+             "color": color, "wound_size": wound_size, "wound_depth": wound_depth,
+             "torso_width": torso_width, "offset_x_m": offset_x_m, "offset_y_m": offset_y_m}
     params = {k: v for k, v in given.items() if v is not None}
     print_result(stage.run(None, Config(kind=kind, out=out, seed=seed, params=params)),
                  as_json)

@@ -124,9 +124,9 @@ def _write_sweep(path: Path, result, base_T_scene, height_m: float, step_m: floa
 
     from surfcli.rig.trajectory import TRAJ_KIND, TRAJ_VERSION, sweep_poses
     from surfcli.runs.jsonio import write_json
+    from surfcli.rus.localize_frame import ends_in_scene
 
-    scene_T_base = np.linalg.inv(base_T_scene)
-    ends = np.stack([result.start, result.end]) @ scene_T_base[:3, :3].T + scene_T_base[:3, 3]
+    ends = np.stack(ends_in_scene(result.start, result.end, base_T_scene))
     z_top = float(ends[:, 2].max())
     poses = sweep_poses(ends[0, :2], ends[1, :2], z_top + height_m, step_m)
     body = {"frame": "scene", "units": "m", "base_T_scene": base_T_scene,

@@ -53,7 +53,7 @@ def run(run, config: Config) -> StageResult:
     from surfcli.errors import InputError
     from surfcli.runs import layout
     from surfcli.runs.atomic import write_text
-    from surfcli.runs.jsonio import read_base_T_scene, read_json, write_json
+    from surfcli.runs.jsonio import read_json, write_json
     from surfcli.rus.optimize import (HISTORY_FIELDS, Reacher, SweepTask,
                                       default_height_range, optimize_sweep)
 
@@ -93,23 +93,15 @@ def run(run, config: Config) -> StageResult:
 
         scene = load_scene(config.scene)
     # localize's base frame is the frame of the capture it ran on: bring start/end to the scene
-    base_T_scene = np.eye(4)
-    src = loc.get("source", {})
-    if src.get("kind") == "capture" and src.get("capture"):
-        T = read_base_T_scene(run.capture_dir(src["capture"]) / layout.TRAJECTORY,
-                              "trajectory")
-        if T is not None:
-            base_T_scene = T
-    scene_T_base = np.linalg.inv(base_T_scene)
-    start = scene_T_base[:3, :3] @ np.asarray(loc["start"], float) + scene_T_base[:3, 3]
-    end = scene_T_base[:3, :3] @ np.asarray(loc["end"], float) + scene_T_base[:3, 3]
+    from surfcli.rus.localize_frame import capture_base_T_scene, ends_in_scene, hull_in_scene
+
+    base_T_scene = capture_base_T_scene(run, loc)
+    start, end = ends_in_scene(loc["start"], loc["end"], base_T_scene)
     # the subject's hull (base frame of that capture) in the scene frame: the per-sweep
     # clustering is cropped to it plus OptimizeConfig.crop_margin_m
-    hull = np.asarray(loc.get("hull") or [], float).reshape(-1, 2)
-    hull_xy = None
-    if len(hull) >= 3:
-        h3 = np.c_[hull, np.full(len(hull), float(np.asarray(loc["start"], float)[2]))]
-        hull_xy = tuple(map(tuple, (h3 @ scene_T_base[:3, :3].T + scene_T_base[:3, 3])[:, :2]))
+    hull = hull_in_scene(loc.get("hull"), float(np.asarray(loc["start"], float)[2]),
+                         base_T_scene)
+    hull_xy = None if hull is None else tuple(map(tuple, hull))
     from surfcli.stages.subject import localize_config
 
     hr = cfg.height_range_m

@@ -11,7 +11,11 @@ The registry ``PHANTOMS`` maps each kind to its generator (one module per phanto
   and a tunnel, Filko §6.2;
 - ``wound-undercut`` (``wound_undercut.py``): a deep ulcer with overhanging walls, an
   undermined pocket and a tunnel, built by exact CSG and meshed by marching tetrahedra
-  (``marching_tets.py``), not smooth CSG + surface nets like the others.
+  (``marching_tets.py``), not smooth CSG + surface nets like the others;
+- ``adult-leg`` (``adult_leg.py``): an adult-proportioned lower torso and thighs (longer,
+  slimmer thighs, a wider pelvis, placement offsets on the table) from capsules and smooth
+  unions, meshed by marching tetrahedra: the RUS job's check on bodies longer than one
+  sweep of the arm.
 
 Every scene is in the scene frame (table top z = 0, z up, metres), has a ``table`` mesh, and is
 deterministic for its seed. See ``docs/phantoms.md``.
@@ -24,6 +28,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from surfcli.errors import InputError
+from surfcli.rig.sim.phantoms.adult_leg import AdultLegParams, make_adult_leg
 from surfcli.rig.sim.phantoms.cylinder import make_cylinder
 from surfcli.rig.sim.phantoms.leg import LegParams, make_leg
 from surfcli.rig.sim.phantoms.wound_pressure import PressureParams, make_wound_pressure
@@ -37,6 +42,7 @@ PHANTOMS: dict[str, Callable[..., Scene]] = {
     "wound-venous": make_wound_venous,
     "wound-pressure": make_wound_pressure,
     "wound-undercut": make_wound_undercut,
+    "adult-leg": make_adult_leg,
 }
 
 _PARAMS: dict[str, tuple[str, ...]] = {
@@ -45,6 +51,7 @@ _PARAMS: dict[str, tuple[str, ...]] = {
     "wound-venous": tuple(VenousParams.__dataclass_fields__),
     "wound-pressure": tuple(PressureParams.__dataclass_fields__),
     "wound-undercut": tuple(UndercutParams.__dataclass_fields__),
+    "adult-leg": tuple(AdultLegParams.__dataclass_fields__),
 }
 
 

@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "eval": ("surfcli.cli.eval", "eval_", "Accuracy and coverage against the scene's ground truth."),
     "optimize": ("surfcli.cli.optimize", "optimize", "Optimise the sweep height profile with CEM (RUS §III-G)."),
     "usplan": ("surfcli.cli.usplan", "usplan", "Plan the ultrasound probe trajectory (RUS §III-H)."),
+    "plan-placement": ("surfcli.cli.plan_placement", "plan_placement", "Propose where to put the robot so the sweep reaches the clinical region."),
     "nbv": ("surfcli.cli.nbv", "nbv", "Record a wound by next-best-view planning (Filko et al.)."),
     "scan": ("surfcli.cli.scan", "scan", "Run the whole job (rus or wound) for the bedside."),
     "report": ("surfcli.cli.report", "report", "Write report.html for a run directory."),

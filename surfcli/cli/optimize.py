@@ -9,6 +9,7 @@ from surfcli.robot.models import ROBOTS
 from surfcli.rus.cem import CEMConfig
 from surfcli.rus.optimize import OPTIMIZERS, OptimizeConfig as O
 from surfcli.rus.optimizer_bo import BOConfig
+from surfcli.rus.sweep_extent import EXTENTS, RegionConfig
 from surfcli.stages.optimize import RIGS, Config
 
 
@@ -39,10 +40,12 @@ from surfcli.stages.optimize import RIGS, Config
 @field_option(O, "workers", "--workers", type=int,
               help="Parallel processes for the agents (1 on the hardware rig: one arm).")
 @field_option(Config, "execute", "--execute", is_flag=True)
+@field_option(Config, "extent", "--extent", type=click.Choice(EXTENTS))
+@field_option(RegionConfig, "side", "--side", type=click.Choice(["left", "right"]))
 @json_option
 def optimize(run_dir, rig, scene, replay_from, optimizer, robot, rig_file, seed, n_epochs,
              n_agents, n_best, budget, height_range_m, constant_heights_m, step_m, workers,
-             execute, as_json) -> None:
+             execute, extent, side, as_json) -> None:
     """Optimise the sweep's height profile (Eq. 6) by scan → composite → cluster → score.
 
     Reads RUN_DIR/localize/localize.json (run 'surfcli localize' first). Writes
@@ -56,6 +59,7 @@ def optimize(run_dir, rig, scene, replay_from, optimizer, robot, rig_file, seed,
       surfcli optimize runs/a --scene scenes/leg
       surfcli optimize runs/a --scene scenes/leg --optimizer bo --json | jq .best.score
       surfcli optimize runs/a --scene scenes/cyl --optimizer constant --robot free
+      surfcli optimize runs/a --scene scenes/adult --extent region --side left
       surfcli optimize runs/b --rig hardware --rig-file rig.json     # dry run, sends nothing
       surfcli optimize runs/b --rig hardware --rig-file rig.json --execute
 
@@ -75,7 +79,8 @@ def optimize(run_dir, rig, scene, replay_from, optimizer, robot, rig_file, seed,
             height_range_m=_floats(height_range_m, "--height-range", 2))
     result = stage.run(RunDir(run_dir), Config(rig=rig, scene=scene, replay_from=replay_from,
                                                rig_file=rig_file, execute=execute,
-                                               optimize=opt))
+                                               optimize=opt, extent=extent,
+                                               region=RegionConfig(side=side)))
     print_result(result, as_json)
 
 

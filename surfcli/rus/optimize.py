@@ -35,6 +35,7 @@ from surfcli.errors import InputError, NoAnswerError, SafetyError, UnreachableEr
 from surfcli.rus.cem import CEM, CEMConfig
 from surfcli.rus.localize import LocalizeConfig
 from surfcli.rus.optimizer_bo import BayesOpt, BOConfig, ConstantGrid
+from surfcli.rus.sweep_extent import plan_task_sweep
 from surfcli.rus.sweep_trajectory import PAPER_HEIGHT_RANGE_M, SweepPlan, plan_sweep
 
 OPTIMIZERS = ("cem", "bo", "constant")
@@ -133,6 +134,10 @@ class SweepTask:
     """How the composite is clustered to its subject (RUS §III-E "clustered again"): the
     run's own localize settings (``config/localize.json``), so that a ``localize --voxel``
     holds for every sweep's clustering too."""
+
+    segments: tuple[tuple[float, float, float], ...] | None = None
+    """The path cut into overlapping segments (distance from ``start_xy`` to, to, the
+    segment's highest reachable height), or None for one sweep (``rus.sweep_extent``)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.localize, dict):  # read back from optimize.json
@@ -255,8 +260,7 @@ def score_frames(frames, task: SweepTask, seed: int) -> dict[str, Any]:
 def evaluate_agent(task: SweepTask, coeffs: np.ndarray, seed: int) -> dict[str, Any]:
     """Run and score one sweep; never raises for a failed sweep (status says why)."""
     t0 = time.perf_counter()
-    plan = plan_sweep(coeffs, task.start_xy, task.end_xy, task.z_ref_m, task.step_m,
-                      task.height_range_m)
+    plan = plan_task_sweep(coeffs, task, task.height_range_m)
     try:
         rig = _rig(task, seed)
         frames = []
@@ -490,8 +494,7 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
             X = np.asarray(opt.ask(), float)
             if on_round:
                 on_round(rnd, len(X))
-            plans = [plan_sweep(x, task.start_xy, task.end_xy, task.z_ref_m, task.step_m,
-                                (lo, hi)) for x in X]
+            plans = [plan_task_sweep(x, task, (lo, hi)) for x in X]
             reach = [reacher.check(p.scene_T_cam) for p in plans]
             seeds = [int(np.random.SeedSequence([config.seed, rnd, k]).generate_state(1)[0])
                      for k in range(len(X))]
@@ -675,7 +678,7 @@ def plan_first_round(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     via = None
     out = []
     for k, x in enumerate(X):
-        plan = plan_sweep(x, task.start_xy, task.end_xy, task.z_ref_m, task.step_m, (lo, hi))
+        plan = plan_task_sweep(x, task, (lo, hi))
         row: dict[str, Any] = {"agent": k, "coeffs": [float(v) for v in x],
                                "frames": len(plan.s), "path_m": round(plan.path_length_m, 4),
                                "h_min": round(float(plan.heights_m.min()), 4),

@@ -20,6 +20,7 @@ STAGES: dict[str, str] = {
     "eval": "surfcli.stages.eval",
     "optimize": "surfcli.stages.optimize",
     "usplan": "surfcli.stages.usplan",
+    "plan-placement": "surfcli.stages.placement",
     "nbv": "surfcli.stages.nbv",
     "report": "surfcli.stages.report",
     "phantom": "surfcli.stages.phantom",

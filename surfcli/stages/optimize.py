@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from surfcli.rus.optimize import OptimizeConfig
+from surfcli.rus.sweep_extent import RegionConfig
 from surfcli.stages.result import StageResult
 
 RIGS = ("sim", "replay", "hardware")
@@ -37,6 +38,13 @@ class Config:
     sends nothing."""
     optimize: OptimizeConfig = field(default_factory=OptimizeConfig)
     """The optimiser, the sweep and the robot model (RUS §III-G)."""
+    extent: str = "auto"
+    """What the sweep covers: subject (localize's start to end, RUS §III-D), region (the
+    clinical region: inguinal fold to mid-thigh with registration margins, split into
+    reachable segments if needed) or auto (the subject when reachable, else the region;
+    rus/sweep_extent.py). With an explicit height range only subject or region."""
+    region: RegionConfig = field(default_factory=RegionConfig)
+    """The clinical region (side, fold, margins, segment overlap)."""
 
 
 def run(run, config: Config) -> StageResult:
@@ -54,8 +62,7 @@ def run(run, config: Config) -> StageResult:
     from surfcli.runs import layout
     from surfcli.runs.atomic import write_text
     from surfcli.runs.jsonio import read_json, write_json
-    from surfcli.rus.optimize import (HISTORY_FIELDS, Reacher, SweepTask,
-                                      default_height_range, optimize_sweep)
+    from surfcli.rus.optimize import HISTORY_FIELDS, Reacher, SweepTask, optimize_sweep
 
     cfg = copy.deepcopy(config.optimize)  # the resolved copy gets the derived height range
     rig_name = config.rig
@@ -113,12 +120,8 @@ def run(run, config: Config) -> StageResult:
                      keep_points=cfg.keep_points, crop_hull_xy=hull_xy,
                      crop_margin_m=cfg.crop_margin_m, localize=localize_config(run))
     reacher = Reacher(cfg.robot, scene, config.rig_file, cfg.sensor)
-    if hr is None:
-        from surfcli.rig.sim.sensors import get_sensor
-
-        task.height_range_m = default_height_range(task, reacher,
-                                                   get_sensor(cfg.sensor).min_range)
-    else:
+    task, extent = sweep_extent(run, loc, task, reacher, cfg, config, base_T_scene)
+    if hr is not None:
         _check_heights(task, reacher, hr, cfg.robot)
     cfg.height_range_m = task.height_range_m
     hw = None
@@ -148,7 +151,8 @@ def run(run, config: Config) -> StageResult:
         body_cfg.update(rig_file=str(config.rig_file), execute=True)
     with run.record("optimize", body_cfg, seed=cfg.seed) as rec:
         rec.input(loc_path)
-        console.info(f"optimize ({optimizer}): sweep {math.dist(start[:2], end[:2]):.3f} m, "
+        console.info(f"optimize ({optimizer}): sweep {math.dist(task.start_xy, task.end_xy):.3f} m"
+                     f" ({extent['extent']}, {extent['segments']} segment(s)), "
                      f"heights {task.height_range_m[0]:.3f}-{task.height_range_m[1]:.3f} m "
                      f"above the subject's top (z = {task.z_ref_m:.3f} m)")
         total = {"cem": cfg.cem.n_epochs * cfg.cem.n_agents, "bo": cfg.bo.budget}.get(optimizer)
@@ -184,7 +188,7 @@ def run(run, config: Config) -> StageResult:
         summary = result.summary()
         files = [write_json(run.path(layout.OPTIMIZE_BEST), "trajectory", 1, best_body),
                  write_json(run.path(layout.OPTIMIZE_JSON), "optimize", 1,
-                            {**summary, "config": body_cfg}),
+                            {**summary, "sweep_extent": extent, "config": body_cfg}),
                  write_score_curve(result, run.path(layout.OPTIMIZE_FIGURE)),
                  write_reconstructions(result, run.path(layout.OPTIMIZE_RECONSTRUCTIONS)),
                  run.write_config("optimize", body_cfg)]
@@ -199,10 +203,51 @@ def run(run, config: Config) -> StageResult:
             ("best score", f"{b['score']:.4f} (round {b['round']}, agent {b['agent']})"),
             ("metrics 1/2/3", f"{b['metric1']:.3f} / {b['metric2']:.3f} / {b['metric3']:.3f}"),
             ("best heights", f"{b['height_min_m']:.3f}-{b['height_max_m']:.3f} m above the top"),
-            ("converged (§IV-B)", summary["converged_at_epoch"]), ("folder", out)]
+            ("converged (§IV-B)", summary["converged_at_epoch"]),
+            ("sweep extent", extent_line(extent)), ("folder", out)]
     return StageResult("optimize", run.path(layout.OPTIMIZE_BEST),
                        {**summary, "files": {run.rel(f): str(f) for f in files + [hist]}},
                        f"optimize ({optimizer})", rows, files=files + [hist])
+
+
+def sweep_extent(run, loc, task, reacher, cfg, config, base_T_scene):
+    """The task over the chosen extent (``rus.sweep_extent.choose_extent``; with an explicit
+    height range only the ends change) and the choice's summary for optimize.json."""
+    import dataclasses
+
+    from surfcli.errors import InputError
+    from surfcli.rig.sim.sensors import get_sensor
+    from surfcli.rus.sweep_extent import EXTENTS, ExtentChoice, choose_extent
+    from surfcli.stages.region import run_region
+
+    if config.extent not in EXTENTS:
+        raise InputError(f"unknown sweep extent {config.extent!r}",
+                         hint="valid: " + ", ".join(EXTENTS))
+    config.region.check()
+    if cfg.height_range_m is None:
+        choice = choose_extent(task, reacher, get_sensor(cfg.sensor).min_range, config.extent,
+                               lambda: run_region(run, loc, base_T_scene, config.region),
+                               config.region)
+    elif config.extent == "region":
+        region, ends = run_region(run, loc, base_T_scene, config.region)
+        if ends is None:
+            raise InputError("extent 'region' needs the clinical region, and the legs could "
+                             "not be told apart in localize's subject")
+        choice = ExtentChoice("region", dataclasses.replace(
+            task, start_xy=tuple(map(float, ends[0][:2])),
+            end_xy=tuple(map(float, ends[1][:2]))), "the clinical region", region)
+    else:
+        choice = ExtentChoice("subject", task, "the whole subject (RUS §III-D)")
+    return choice.task, choice.summary()
+
+
+def extent_line(extent) -> str:
+    """One line on the sweep's extent, for the summary table and the report."""
+    seg = f", {extent['segments']} segments" if extent["segments"] > 1 else ""
+    region = extent.get("region")
+    of = "" if extent["extent"] != "region" or not region else \
+        f" of the subject's {region['subject_length_m']:.2f} m"
+    return f"{extent['extent']}: {extent['length_m']:.3f} m{of}{seg} ({extent['reason']})"
 
 
 def _check_heights(task, reacher, heights, robot: str) -> None:

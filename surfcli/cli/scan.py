@@ -24,6 +24,10 @@ from surfcli.jobs.plans import ScanOptions
 @field_option(ScanOptions, "side", "--side", type=click.Choice(["left", "right"]))
 @field_option(ScanOptions, "step_m", "--step", type=float)
 @field_option(ScanOptions, "max_views", "--max-views", type=int)
+@field_option(ScanOptions, "robot", "--robot",
+              type=click.Choice(["ur3e", "ur5e", "ur10e", "free"], case_sensitive=False))
+@field_option(ScanOptions, "sweep_extent", "--sweep-extent",
+              type=click.Choice(["auto", "subject", "region"]))
 @click.option("--no-report", is_flag=True, help="Do not write report.html at the end.")
 @click.option("--resume", is_flag=True,
               help="Continue an interrupted scan of RUN_DIR from its last complete step, with "
@@ -41,8 +45,8 @@ def scan(run_dir, job, scene, phantom, no_report, resume, as_json, **options) ->
     and runs the rest, with the same results as an uninterrupted run.
 
     \b
-    rus:   phantom -> top frame -> localize -> optimize (CEM) -> final sweep -> register
-           -> score -> eval -> usplan -> report
+    rus:   phantom -> top frame -> localize -> placement -> optimize (CEM) -> final sweep
+           -> register -> score -> eval -> usplan -> report
     wound: phantom -> nbv -> eval -> report
 
     \b
@@ -50,6 +54,7 @@ def scan(run_dir, job, scene, phantom, no_report, resume, as_json, **options) ->
       surfcli scan runs/leg --job rus --phantom leg --seed 0
       surfcli scan runs/leg --job rus --quick          # about a minute, for a demonstration
       surfcli scan runs/leg --resume                   # after an interruption
+      surfcli scan runs/adult --job rus --phantom adult-leg --quick
       surfcli scan runs/wound --job wound --phantom wound-pressure --json | jq .summary
     """
     from surfcli import console

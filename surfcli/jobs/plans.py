@@ -17,6 +17,7 @@ from typing import Any
 
 from surfcli.jobs.engine import RUN, Step
 from surfcli.runs import layout
+from surfcli.stages.placement import PLACEMENT_RIG
 
 JOBS = ("rus", "wound")
 DEFAULT_PHANTOM = {"rus": "leg", "wound": "wound-venous"}
@@ -63,6 +64,12 @@ class ScanOptions:
     """hardware: really move the arm (default: a dry run that plans and checks)."""
     report: bool = True
     """Write report.html at the end."""
+    robot: str = "ur3e"
+    """rus: the arm whose reach the sweep is planned for (ur3e, ur5e, ur10e), or free (a
+    free-flying mount: no reach limit, no placement step)."""
+    sweep_extent: str = "auto"
+    """rus: what the sweep covers: auto (the whole subject when reachable, else the clinical
+    region from the inguinal fold to mid-thigh, in segments if needed), subject or region."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -106,9 +113,23 @@ def build_steps(opts: ScanOptions) -> list[Step]:
                  title="top frame"),
             Step("localize", "localize", {"capture": "top", "localize": {"seed": seed}},
                  title="localize the legs"),
+        ]
+        free = opts.robot == "free"
+        if not free:
+            # where the base must stand for the region to be reachable (exit 1 if nowhere);
+            # in simulation its rig file places the arm for optimize's and usplan's checks,
+            # on hardware the rig file's base is where the arm stands: the step only says
+            # whether it must be moved (rig/hardware/session.py prints it before a move)
+            steps.append(Step("placement", "plan-placement", {
+                "robot": opts.robot, "scene": scene, "rig_file": opts.rig_file,
+                "region": {"side": opts.side}, "step_m": opts.step_m},
+                title=f"robot placement ({opts.robot})"))
+        placed = f"{RUN}/{PLACEMENT_RIG}" if not (hw or free) else opts.rig_file
+        steps += [
             Step("optimize", "optimize", {
-                "rig": opts.rig, "scene": scene, **_rig(opts),
-                "optimize": {"seed": seed, "step_m": opts.step_m,
+                "rig": opts.rig, "scene": scene, **_rig(opts), "rig_file": placed,
+                "extent": opts.sweep_extent, "region": {"side": opts.side},
+                "optimize": {"seed": seed, "step_m": opts.step_m, "robot": opts.robot,
                              "cem": {"n_epochs": cem["epochs"], "n_agents": cem["agents"],
                                      "n_best": cem["best"]}}},
                  title=f"optimise the sweep (CEM {cem['epochs']}x{cem['agents']})"),
@@ -129,6 +150,8 @@ def build_steps(opts: ScanOptions) -> list[Step]:
                                                "eval": {"seed": seed}},
                               title="accuracy (ground truth)"))
         steps.append(Step("usplan", "usplan", {"scene": scene, "rig": opts.rig, **_rig(opts),
+                                               "placement": None if (hw or free) else
+                                               f"{RUN}/{PLACEMENT_RIG}",
                                                "usplan": {"side": opts.side}},
                           title=f"probe plan ({opts.side} leg)"))
     else:

@@ -15,9 +15,12 @@ thigh (§III-H), and registration needs some surface beyond it. So:
 - **The extent** (``choose_extent``): ``subject`` (the paper's), ``region``, or ``auto``:
   the subject when a sweep over it is reachable (so results on a body that fits do not
   change), else the region.
-- **Segments**: when one straight sweep over the region cannot be reached at the sensor's
-  lowest height, the path is cut into ``k`` overlapping segments (``overlap_m``), each with
-  the highest constant height the arm reaches over it. One Eq. 6 profile runs over the whole
+- **Segments**: when one straight sweep over the region is reachable only over a height
+  range narrower than ``min_span_m`` (its farthest pose caps the whole sweep), the path is
+  cut into ``k`` overlapping segments (``overlap_m``), each with the highest constant
+  height the arm reaches over it. From one fixed base a pose unreachable at the lowest
+  height stays unreachable in any segment: that case is the placement's
+  (``plan-placement``), not the segments'. One Eq. 6 profile runs over the whole
   path (nλ from 0 to 1 over the region, the paper's formula unchanged); each segment's
   poses are clipped to its own height range; the segments are swept one after the other
   from one base, so all frames are in one base frame and the union is composited and
@@ -58,6 +61,9 @@ class RegionConfig:
     """Overlap of neighbouring segments when the region is split."""
     max_segments: int = 4
     """At most this many segments."""
+    min_span_m: float = 0.08
+    """A single sweep whose reachable height range is narrower than this is split into
+    segments, so the segments nearer the base keep a wider range."""
 
     def check(self) -> "RegionConfig":
         if self.side not in ("left", "right"):
@@ -255,10 +261,12 @@ def choose_extent(task, reacher, sensor_min_range_m: float, extent: str, region_
                     end_xy=(float(e[0]), float(e[1])), segments=None)
     why = ("auto: the whole subject is out of reach; " if extent == "auto" else "") + \
         "the clinical region (inguinal fold to mid-thigh, with registration margins)"
-    first_err = None
+    first_err, single = None, None
     try:
         hr = default_height_range(rtask, reacher, sensor_min_range_m)
-        return ExtentChoice("region", replace(rtask, height_range_m=hr), why, region)
+        single = ExtentChoice("region", replace(rtask, height_range_m=hr), why, region)
+        if hr[1] - hr[0] >= config.min_span_m:
+            return single
     except UnreachableError as exc:
         first_err = exc
     length = math.dist(rtask.start_xy, rtask.end_xy)
@@ -275,10 +283,14 @@ def choose_extent(task, reacher, sensor_min_range_m: float, extent: str, region_
         except UnreachableError:
             continue
         hi = max(h for _, _, h in segs)
+        if single is not None and hi <= single.task.height_range_m[1] + 1e-9:
+            continue  # no segment reaches higher than the one sweep: nothing gained
         return ExtentChoice("region", replace(rtask, height_range_m=(lo, hi),
                                               segments=tuple(segs)),
                             why + f"; one sweep is out of reach, split into {k} segments "
                                   f"overlapping {config.overlap_m:g} m", region)
+    if single is not None:
+        return single
     raise UnreachableError(f"the {reacher.robot} cannot reach the clinical region "
                            f"({length:.2f} m) from its placement, also in "
                            f"{config.max_segments} segments ({first_err.message})",

@@ -74,8 +74,8 @@ def run(run, config: Config) -> StageResult:
 
     from surfcli import console
     from surfcli.errors import InputError, NoAnswerError
-    from surfcli.robot.rigfile import FREE, default_rig, load_rig_file, save_rig_file
-    from surfcli.runs.jsonio import write_json
+    from surfcli.robot.rigfile import FREE, default_rig, load_rig_file
+    from surfcli.runs import layout
     from surfcli.rus.localize_frame import capture_base_T_scene, ends_in_scene, hull_in_scene
     from surfcli.stages.region import localize_output, run_region
 
@@ -132,12 +132,29 @@ def run(run, config: Config) -> StageResult:
             "start": list(map(float, ends[0])), "end": list(map(float, ends[1])),
             "height_range_m": [lo, hi], "min_span_m": config.min_span_m,
             "current_base_xy": current[:2].tolist(), "candidates": rows}
-    run.ensure()
+    from dataclasses import asdict
+
+    with run.record("plan-placement", asdict(config)) as rec:
+        rec.input(run.path(layout.LOCALIZE_JSON))
+        out = _write(run, rig, rows, ok, cur, body, what, lo, config, rec)
+    return out
+
+
+def _write(run, rig, rows, ok, cur, body, what, lo, config, rec) -> StageResult:
+    """Choose, write placement/ and return the result (or raise NoAnswerError)."""
+    import numpy as np
+
+    from surfcli import console
+    from surfcli.errors import NoAnswerError
+    from surfcli.robot.rigfile import save_rig_file
+    from surfcli.runs.jsonio import write_json
+
+    hi = body["height_range_m"][1]
     table = run.path(PLACEMENT_JSON)
     if not ok:
         best = max(rows, key=lambda r: (r["reached_at_lowest"], -r["move_m"]))
         body.update(status="unreachable", nearest=best)
-        write_json(table, "placement", 1, body)
+        rec.output(write_json(table, "placement", 1, body))
         raise NoAnswerError(
             f"no placement of the {rig.robot} reaches {what} at {lo:.2f}-{lo + config.min_span_m:.2f}"
             f" m above the subject; nearest: base at x = {best['base_xy'][0]:.2f}, "
@@ -153,6 +170,10 @@ def run(run, config: Config) -> StageResult:
     rig_path = save_rig_file(rig, run.path(PLACEMENT_RIG))
     body.update(status=status, proposal=pick, rig_file=str(rig_path))
     write_json(table, "placement", 1, body)
+    for f in (rig_path, table):
+        rec.output(f)
+    rec.results.update({"status": status, "base_xy": pick["base_xy"],
+                        "move_m": pick["move_m"]})
     b = pick["base_xy"]
     line = (f"put the {rig.robot} base at x = {b[0]:+.3f} m, y = {b[1]:+.3f} m (scene frame: "
             f"table top, x toward the feet), {pick['move_m']:.3f} m from the current placement")

@@ -37,6 +37,9 @@ class Config:
     """hardware: send the probe program (without it: a dry run, nothing is sent)."""
     figure: bool = True
     """Draw usplan/usplan.png."""
+    placement: str | None = None
+    """sim: a rig file whose base placement the reach check uses (plan-placement's
+    placement/rig.json); default the robot's default placement."""
     usplan: UsplanConfig = field(default_factory=UsplanConfig)
     """The planner's settings (side, key points, step, robot, force, ...)."""
 
@@ -111,6 +114,14 @@ def run(run, config: Config) -> StageResult:
     # the cloud is in its capture's base frame; a free-mount capture's base is the scene
     # frame, so the robot stands at its default place (surfcli.robot.rigfile)
     base_T_scene = default_base_T_scene(cfg.robot)
+    if config.placement is not None and hw_rig is None:
+        from surfcli.robot.rigfile import load_rig_file
+
+        placed = load_rig_file(config.placement)
+        if placed.robot != cfg.robot:
+            raise InputError(f"{config.placement}: places robot {placed.robot!r}, usplan "
+                             f"plans for {cfg.robot!r}")
+        base_T_scene = placed.base_T_scene
     base_T_cloud = base_T_scene
     if hw_rig is not None:  # a hardware capture's cloud is in the robot's base frame
         base_T_scene, base_T_cloud = hw_rig.base_T_scene, np.eye(4)

@@ -50,6 +50,23 @@ def close_rig(rig) -> None:
             close()
 
 
+def print_base_placement(rig, what: str) -> None:
+    """Say where the rig file puts the arm's base before anything moves: the person at the
+    bedside checks it against the robot (``surfcli plan-placement`` proposes one that
+    reaches the clinical region)."""
+    import numpy as np
+
+    from surfcli import console
+
+    T = getattr(rig, "base_T_scene", None)
+    if T is None:
+        return
+    p = np.linalg.inv(np.asarray(T, float))[:3, 3]
+    console.info(f"{what}: the robot base must stand at x = {p[0]:+.3f}, y = {p[1]:+.3f}, "
+                 f"z = {p[2]:+.3f} m in the scene frame (table top; the rig file's "
+                 f"base_T_scene; 'surfcli plan-placement' proposes one) before it moves")
+
+
 @contextmanager
 def hardware_session(rig, run, rec, what: str, planned_frames: int | None = None,
                      partial_results: bool = False,
@@ -73,6 +90,7 @@ def hardware_session(rig, run, rec, what: str, planned_frames: int | None = None
         Write ``rig/rig.json`` (``rig.describe()``) when something was recorded.
     """
     session = HardwareSession()
+    print_base_placement(rig, what)
     try:
         with rig.robot.session():
             yield session

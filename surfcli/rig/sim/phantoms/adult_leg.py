@@ -104,7 +104,9 @@ class AdultLegBody:
         self.dx = -(L - Lt) / 2 + p.offset_x_m
         self.dy = p.offset_y_m
         self.torso_h = 0.42 * W                      # abdomen height above the table
-        self.hip_y = p.thigh_radius + 0.005          # thigh axes at the hip (crotch gap)
+        # thigh axes at the hip: the inner thighs touch and overlap in the crotch (soft
+        # tissue pressed together), so the valley between them rises toward the pelvis
+        self.hip_y = 0.75 * p.thigh_radius
         self.knee_y = p.leg_gap / 2 + p.knee_radius
         self.hip = lambda side: np.array([-0.03, side * self.hip_y, 0.8 * p.thigh_radius])
         self.knee = lambda side: np.array([L - p.knee_radius, side * self.knee_y,

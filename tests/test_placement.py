@@ -16,8 +16,8 @@ from surfcli.geometry.transforms import make_pose
 from surfcli.rig.sim.phantoms import make_phantom
 from surfcli.rus.localize_frame import ends_in_scene, hull_in_scene, to_scene
 from surfcli.rus.optimize import SweepTask
-from surfcli.rus.sweep_extent import (RegionConfig, choose_extent, clinical_region,
-                                      plan_task_sweep, segment_bounds)
+from surfcli.rus.sweep_extent import RegionConfig, choose_extent, clinical_region
+from surfcli.rus.sweep_segments import plan_task_sweep, segment_bounds
 
 VOXEL = 0.008  # coarse meshing keeps these tests fast
 

@@ -35,7 +35,7 @@ from surfcli.errors import InputError, NoAnswerError, SafetyError, UnreachableEr
 from surfcli.rus.cem import CEM, CEMConfig
 from surfcli.rus.localize import LocalizeConfig
 from surfcli.rus.optimizer_bo import BayesOpt, BOConfig, ConstantGrid
-from surfcli.rus.sweep_extent import plan_task_sweep
+from surfcli.rus.sweep_segments import plan_task_sweep
 from surfcli.rus.sweep_trajectory import PAPER_HEIGHT_RANGE_M, SweepPlan, plan_sweep
 
 OPTIMIZERS = ("cem", "bo", "constant")
@@ -137,7 +137,7 @@ class SweepTask:
 
     segments: tuple[tuple[float, float, float], ...] | None = None
     """The path cut into overlapping segments (distance from ``start_xy`` to, to, the
-    segment's highest reachable height), or None for one sweep (``rus.sweep_extent``)."""
+    segment's highest reachable height), or None for one sweep (``rus.sweep_segments``)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.localize, dict):  # read back from optimize.json

@@ -267,3 +267,14 @@ def test_plan_placement_bad_input(tmp_path):
         placement.run(run, placement.Config(extent="everything"))
     with pytest.raises(InputError, match="free mount"):
         placement.run(run, placement.Config(robot="free"))
+
+
+def test_the_arms_reach_is_the_binding_constraint(tmp_path, adult):
+    """The whole 0.95 m body shifted 0.15 m: out of the UR3e's reach from every base near
+    its own (previous test), within the UR5e's (0.85 m reach) from some base."""
+    from surfcli.stages import placement
+
+    run = _localized_run(tmp_path, adult[0.15])
+    res = placement.run(run, placement.Config(robot="ur5e", extent="subject", grid_m=0.1,
+                                              along_m=0.2, across_m=0.0))
+    assert res.body["proposal"]["reaches"] and res.body["robot"] == "ur5e"

@@ -233,6 +233,16 @@ def _read_history(p: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def _extent_line(extent: dict) -> str:
+    """optimize.json's sweep_extent as one line (what the sweep covers, and why)."""
+    seg = f", {extent.get('segments')} segments" if (extent.get("segments") or 1) > 1 else ""
+    region = extent.get("region") or {}
+    of = (f" of the subject's {num(region.get('subject_length_m'), 2)} m"
+          if extent.get("extent") == "region" and region else "")
+    return (f"{extent.get('extent')}: {num(extent.get('length_m'), 3)} m{of}{seg} "
+            f"({extent.get('reason', '')})")
+
+
 def optimize_section(ctx: Context) -> Section | None:
     d = ctx.path("optimize")
     files = [d / f for f in ("history.csv", "optimize.json", "best.json")]
@@ -255,6 +265,8 @@ def optimize_section(ctx: Context) -> Section | None:
                  + " m"),
                 ("converged (§IV-B)", summary.get("converged_at_epoch") or "not within the run"),
                 ("seed", summary.get("seed"))]
+        if summary.get("sweep_extent"):
+            rows.append(("sweep extent", _extent_line(summary["sweep_extent"])))
         parts.append(kv_table(rows))
         per = summary.get("per_round") or []
         if per:

@@ -31,7 +31,7 @@ thigh (§III-H), and registration needs some surface beyond it. So:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -258,7 +258,3 @@ def choose_extent(task, reacher, sensor_min_range_m: float, extent: str, region_
                            f"{config.max_segments} segments ({first_err.message})",
                            hint="run 'surfcli plan-placement RUN_DIR' for a placement that "
                                 "reaches it")
-
-
-def region_config_dict(config: RegionConfig) -> dict[str, Any]:
-    return asdict(config)

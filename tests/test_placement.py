@@ -248,6 +248,8 @@ def test_plan_placement_without_a_reaching_base_names_the_nearest(tmp_path, adul
     run = _localized_run(tmp_path, adult[0.15])
     # the whole 0.95 m subject from a base that may not move: nothing reaches
     cfg = placement.Config(extent="subject", grid_m=0.1, along_m=0.1, across_m=0.0)
+    run.path(placement.PLACEMENT_RIG).parent.mkdir(parents=True, exist_ok=True)
+    run.path(placement.PLACEMENT_RIG).write_text("{}")   # an earlier proposal
     with pytest.raises(NoAnswerError, match=r"nearest: base at x = .*reaches \d+ %"):
         placement.run(run, cfg)
     body = json.loads(run.path(placement.PLACEMENT_JSON).read_text())

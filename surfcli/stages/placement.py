@@ -152,14 +152,21 @@ def _write(run, rig, rows, ok, cur, body, what, lo, config, rec) -> StageResult:
     hi = body["height_range_m"][1]
     table = run.path(PLACEMENT_JSON)
     if not ok:
-        best = max(rows, key=lambda r: (r["reached_at_lowest"], -r["move_m"]))
+        best = max(rows, key=lambda r: (r["reached_at_lowest"], r["height_max_m"] or 0.0,
+                                        -r["move_m"]))
         body.update(status="unreachable", nearest=best)
         rec.output(write_json(table, "placement", 1, body))
+        stale = run.path(PLACEMENT_RIG)
+        if stale.exists():  # an earlier proposal must not pass for this run's answer
+            stale.unlink()
+        got = (f"reaches constant sweeps {lo:.2f}-{best['height_max_m']:.2f} m"
+               if best["height_max_m"] is not None else
+               f"reaches {100 * best['reached_at_lowest']:.0f} % of the sweep's poses at "
+               f"{lo:.2f} m")
         raise NoAnswerError(
-            f"no placement of the {rig.robot} reaches {what} at {lo:.2f}-{lo + config.min_span_m:.2f}"
-            f" m above the subject; nearest: base at x = {best['base_xy'][0]:.2f}, "
-            f"y = {best['base_xy'][1]:.2f} m (scene frame) reaches "
-            f"{100 * best['reached_at_lowest']:.0f} % of the sweep's poses at {lo:.2f} m",
+            f"no placement of the {rig.robot} reaches {what} at {lo:.2f}-"
+            f"{lo + config.min_span_m:.2f} m above the subject; nearest: base at x = "
+            f"{best['base_xy'][0]:+.2f}, y = {best['base_xy'][1]:+.2f} m (scene frame) {got}",
             hint="a larger arm (--robot ur5e), a narrower region, or move the table")
     if cur is not None and cur["reaches"]:
         pick, status = cur, "current placement reaches"
@@ -246,14 +253,21 @@ def check_placement(rig, base_T_scene, collider, ends, z_ref: float, lo: float, 
 
     at_lo = reach(lo)
     h_max = None
-    if at_lo == 1.0 and reach(lo + config.min_span_m) == 1.0:
-        h_max = lo + config.min_span_m
-        for h in np.arange(hi, h_max, -0.01):
+    if at_lo == 1.0:
+        h_need = lo + config.min_span_m
+        if reach(h_need) == 1.0:      # then search above it, else below it
+            h_max = h_need
+            heights = np.arange(hi, h_need, -0.01)
+        else:
+            h_max = lo
+            heights = np.arange(h_need - 0.01, lo, -0.01)
+        for h in heights:
             if reach(float(h)) == 1.0:
                 h_max = float(h)
                 break
+    reaches = h_max is not None and h_max >= lo + config.min_span_m - 1e-9
     scene_T_base = np.linalg.inv(base_T_scene)
     return {"base_xy": [round(float(v), 4) for v in scene_T_base[:2, 3]],
             "base_T_scene": np.asarray(base_T_scene, float).tolist(),
-            "reached_at_lowest": round(at_lo, 4), "reaches": h_max is not None,
+            "reached_at_lowest": round(at_lo, 4), "reaches": reaches,
             "height_max_m": None if h_max is None else round(h_max, 4)}

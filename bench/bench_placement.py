@@ -56,8 +56,12 @@ def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int 
     row = {"length_m": length, "dx_m": dx, "dy_m": dy, "robot": robot}
     t0 = time.perf_counter()
     run = root / f"run_{length}_{dx}_{dy}_{robot}"
-    rc, _ = _surfcli("scan", str(run), "--job", "rus", "--quick", "--seed", str(seed),
-                     "--scene", str(scene), "--robot", robot)
+    state = _read(run / "scan" / "state.json")
+    if state and all(st.get("status") == "done" for st in state.get("steps", [])):
+        rc = 0  # a complete scan of this case from an earlier run of the bench (--root)
+    else:
+        rc, _ = _surfcli("scan", str(run), "--job", "rus", "--quick", "--seed", str(seed),
+                         "--scene", str(scene), "--robot", robot)
     row.update(rc=rc, seconds=round(time.perf_counter() - t0, 1))
     opt = _read(run / "optimize" / "optimize.json")
     ext = opt.get("sweep_extent") or {}
@@ -67,13 +71,13 @@ def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int 
                placement=place.get("status"),
                move_m=(place.get("proposal") or {}).get("move_m"),
                score=_read(run / "score" / "final.json").get("score"),
-               coverage=(_read(run / "usplan" / "evaluation.json").get("vessel_coverage")
-                         or {}).get("coverage"))
+               coverage=_read(run / "usplan" / "evaluation.json").get("vessel_coverage"))
     if ext.get("extent"):
         free = root / f"run_{length}_{dx}_{dy}_free"
-        _surfcli("scan", str(free), "--job", "rus", "--quick", "--seed", str(seed),
-                 "--scene", str(scene), "--robot", "free", "--sweep-extent", ext["extent"],
-                 "--no-report")
+        if not (free / "score" / "final.json").is_file():
+            _surfcli("scan", str(free), "--job", "rus", "--quick", "--seed", str(seed),
+                     "--scene", str(scene), "--robot", "free", "--sweep-extent",
+                     ext["extent"], "--no-report")
         row["score_free"] = _read(free / "score" / "final.json").get("score")
         if row["score"] and row["score_free"]:
             row["score_vs_free"] = round(row["score"] / row["score_free"], 4)

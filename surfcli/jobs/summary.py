@@ -22,7 +22,16 @@ def key_results(run: RunDir, job: str) -> dict[str, Any]:
     if job == "rus":
         if (d := _read(root / "localize" / "localize.json")):
             r["sweep_length_m"] = d.get("sweep_length_m")
+        if (d := _read(root / "placement" / "placement.json")):
+            # where the arm's base stands (or must be put) for the region to be reachable
+            r["placement"] = d.get("status")
+            if d.get("proposal"):
+                r["robot_base_xy_m"] = d["proposal"].get("base_xy")
         if (d := _read(root / "optimize" / "optimize.json")):
+            if d.get("sweep_extent"):
+                e = d["sweep_extent"]
+                r["sweep_extent"] = f"{e.get('extent')}, {e.get('length_m')} m, " \
+                                    f"{e.get('segments')} segment(s)"
             best = d.get("best") or {}
             r["optimize_best_score"] = best.get("score")
             r["optimize_sweeps"] = d.get("sweeps")

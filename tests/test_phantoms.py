@@ -24,7 +24,8 @@ ALL_OCCLUDERS = ("drape", "hand", "tube", "blood")
 COARSE = {"leg": {"voxel": 0.008}, "cylinder": {},
           "wound-venous": {"voxel": 0.006, "wound_voxel": 0.0015},
           "wound-pressure": {"voxel": 0.008, "wound_voxel": 0.002},
-          "wound-undercut": {"voxel": 0.008, "wound_voxel": 0.002}}
+          "wound-undercut": {"voxel": 0.008, "wound_voxel": 0.002},
+          "adult-leg": {"voxel": 0.008}}
 
 
 @pytest.fixture(scope="module")

@@ -54,6 +54,11 @@ EXPENSIVE = {
         "30 optimisations",
     "surfcli optimize runs/a --scene scenes/cyl --optimizer constant --robot free":
         "19 constant sweeps",
+    "surfcli optimize runs/a --scene scenes/leg --resweeps 8 --json | jq .gain_over_constant":
+        "CEM 7 x 10 sweeps and 17 more",
+    "surfcli optimize runs/a --scene scenes/adult --extent region --side left":
+        "CEM 7 x 10 sweeps over the adult leg",
+    "surfcli scan runs/adult --job rus --phantom adult-leg --quick": "the quick RUS job",
 }
 
 # Examples whose command CI already runs through another of its examples, that cost seconds
@@ -73,6 +78,8 @@ REPEATS = {
         "measure runs/wound (and this one measures it first)",
     "surfcli measure --compare runs/visit1 runs/visit2":
         "measure runs/wound (and this one measures two visits first)",
+    "surfcli plan-placement runs/a --scene scenes/adult":
+        "plan-placement runs/a (and this one builds and localizes the adult leg first)",
 }
 
 # (exit code, words the one-line error must contain)
@@ -175,14 +182,16 @@ def world(tmp_path_factory):
         # runs/wound: a wound recording as nbv leaves it (nbv/final.ply), here the venous
         # wound's surface sampled with its colours (an NBV run takes minutes)
         _wound_run(Path("runs/wound"), scene, np.eye(4), seed=0)
+        _wound_run(Path("runs/pu"), load_scene(Path("scenes/pu")), np.eye(4), seed=2,
+                   n=150_000)
     finally:
         os.chdir(cwd)
     return w
 
 
-def _wound_run(run: Path, scene, T, seed: int) -> None:
+def _wound_run(run: Path, scene, T, seed: int, n: int = 400_000) -> None:
     """A run whose ``nbv/final.ply`` is ``scene``'s skin and wound sampled with their colours
-    (400,000 points each), moved by ``T``."""
+    (``n`` points each), moved by ``T``."""
     from surfcli.geometry.sampling import sample_mesh_uniform
     from surfcli.runs.clouds import Cloud, write_cloud
     from surfcli.runs.rundir import RunDir
@@ -190,7 +199,7 @@ def _wound_run(run: Path, scene, T, seed: int) -> None:
     pts, cols = [], []
     for m in scene.meshes:
         if m.role in ("subject", "wound"):
-            p, tri = sample_mesh_uniform(m.vertices, m.triangles, 400_000, seed=seed)
+            p, tri = sample_mesh_uniform(m.vertices, m.triangles, n, seed=seed)
             pts.append(p @ T[:3, :3].T + T[:3, 3])
             cols.append(np.rint(m.vertex_colors[m.triangles[tri, 0]] * 255).astype(np.uint8))
     RunDir(run).ensure()
@@ -264,6 +273,13 @@ def _given(example: str, w: Path) -> None:
         shutil.rmtree(w / target, ignore_errors=True)
     elif words[1] == "measure":
         _measured(w, example)
+    elif "scenes/adult" in words:  # the adult leg as the sim phantom example makes it, localized
+        _ok("sim", "phantom", "adult-leg", "--leg-length", "0.65", "--offset-x", "0.15",
+            "--out", "scenes/adult")
+        shutil.rmtree(w / "runs/a")
+        _ok("capture", "runs/a", "--scene", "scenes/adult", "--pose", "0,0,0.55", "--name",
+            "top")
+        _ok("localize", "runs/a")
     elif words[1] == "localize" and "--input" not in words and "--capture" not in words:
         for cap in (w / words[2] / "captures").iterdir():  # a run of one capture, the top frame
             if cap.name != "top":

@@ -363,3 +363,55 @@ def test_localize_settings_of_the_run_reach_the_sweeps_clustering(tmp_path, monk
     (tmp_path / "run/config/localize.json").write_text("{")
     with pytest.raises(InputError):
         read_localize_config(run)
+
+
+# -- streamed sweep processing ---------------------------------------------------------------
+
+def test_streamed_sweep_equals_the_batch_composite_path(tmp_path):
+    """A sweep processed frame by frame as it is captured (``evaluate_agent``'s
+    ``SweepStream``) gives the composite and the scores of the batch path (all frames
+    captured first, ``registration.composite.compose_frames``, then clustered and scored),
+    number for number; a reduction split over several buffers (a small ``buffer_points``)
+    equals the non-eager fusion too."""
+    from surfcli.registration.composite import CompositeConfig, VoxelFusion, compose_frames
+    from surfcli.rig.sim.phantoms import make_phantom, write_phantom
+    from surfcli.rig.sim.sensors import get_sensor
+    from surfcli.rus import optimize as om
+
+    write_phantom(make_phantom("cylinder", seed=0, length=0.2), tmp_path / "cyl")
+    task = om.SweepTask(start_xy=(-0.1, 0.0), end_xy=(0.1, 0.0), z_ref_m=0.1, step_m=0.1,
+                        height_range_m=(0.18, 0.36), scene_dir=str(tmp_path / "cyl"),
+                        pixel_stride=5,
+                        crop_hull_xy=((-0.15, -0.06), (0.15, -0.06), (0.15, 0.06),
+                                      (-0.15, 0.06)), crop_margin_m=0.10)
+    coeffs, seed = np.array([0.25, 0.02, 0.0, -0.01, 0.0]), 7
+    streamed = om.evaluate_agent(task, coeffs, seed, keep_frames=True)
+    assert streamed["status"] == "ok" and streamed["finish_s"] <= streamed["process_s"]
+    # the batch path: capture everything, then the registration composite (not eager)
+    plan = plan_sweep(coeffs, task.start_xy, task.end_xy, task.z_ref_m, task.step_m,
+                      task.height_range_m)
+    rig = om._rig(task, seed)
+    frames = []
+    for i, p in enumerate(plan.scene_T_cam):
+        rig.move_camera(p)
+        frames.append(rig.capture(index=i, timestamp=0.0))
+    sensor = get_sensor(task.sensor)
+    cloud, _ = compose_frames(frames, CompositeConfig(
+        pixel_stride=5, min_depth_m=sensor.min_range, max_depth_m=sensor.max_range, cluster=False))
+    _, mask, metrics = om.process_cloud(cloud, task)
+    for k in ("score", "metric1", "metric2", "metric3", "n_points", "n_subject"):
+        assert streamed[k] == metrics[k], k
+    c2, m2, _ = om.process_frames(frames, task)
+    assert np.array_equal(c2.points, cloud.points) and np.array_equal(c2.colors, cloud.colors)
+    assert np.array_equal(m2, mask)
+    # several reductions (buffer smaller than a frame's samples): eager == batch
+    pts = [fp for fp in streamed["frame_points"]]
+    fused = []
+    for eager in (False, True):
+        f = VoxelFusion(0.002, buffer_points=8_000, eager=eager)
+        for p, c in pts:
+            f.add(p, c)
+        fused.append(f.result())
+    assert np.array_equal(fused[0].points, fused[1].points)
+    assert np.array_equal(fused[0].colors, fused[1].colors)
+    assert np.array_equal(fused[0].attributes["count"], fused[1].attributes["count"])

@@ -158,11 +158,19 @@ class VoxelFusion:
         Samples buffered before a reduction.
     max_grid_cells : int
         Largest dense index grid (4 bytes per cell; default 2^25 cells, 128 MB).
+    eager : bool
+        Do each batch's per-sample work when it is added (per-axis float64 copies, voxel
+        coordinates, the index grid grown to cover it) instead of at the reduction, so that
+        a sweep processed as its frames arrive has little left after the last one
+        (``rus.optimize.SweepStream``). The result is the same: the reduction still runs on
+        the same buffered samples in the same order, and a voxel's slot depends on the
+        samples' order only, not on the grid's extent.
     """
 
     def __init__(self, voxel_size_m: float, buffer_points: int = 1_000_000,
-                 max_grid_cells: int = 1 << 25):
+                 max_grid_cells: int = 1 << 25, eager: bool = False):
         self.voxel_size_m = float(voxel_size_m)
+        self.eager = bool(eager)
         self.buffer_points = int(buffer_points)
         self.max_grid_cells = int(max_grid_cells)
         self.samples = 0
@@ -191,7 +199,7 @@ class VoxelFusion:
             self._has_color = colors is not None
         elif self._has_color != (colors is not None):
             raise ValueError("add colours with every batch or with none")
-        self._buf.append((points, colors))
+        self._buf.append(self._prepare(points, colors) if self.eager else (points, colors))
         self._nbuf += len(points)
         self.samples += len(points)
         # The buffer grows with the fused set, so each reduction (linear in both) is paid for
@@ -258,28 +266,60 @@ class VoxelFusion:
         for name in ("_sum", "_csum"):
             setattr(self, name, getattr(self, name)[:, :m][:, order])
 
-    def _flush(self) -> None:
-        if not self._buf:
-            return
-        # Per axis, contiguous: (n, 3) column reductions and strided arithmetic cost several
-        # times more than the same work on three 1-D arrays.
-        xyz = [np.concatenate([b[0][:, k] for b in self._buf]).astype(np.float64, copy=False)
-               for k in range(3)]
-        rgb = [np.concatenate([b[1][:, k] for b in self._buf]) for k in range(3)] \
-            if self._has_color else None
-        self._buf, self._nbuf = [], 0
+    def _prepare(self, points: np.ndarray, colors: np.ndarray | None):
+        """``eager``: one batch's per-axis float64 coordinates, colours and voxel
+        coordinates, its (lo, hi), and the grid grown to cover it."""
+        xyz = [np.ascontiguousarray(points[:, k], dtype=np.float64) for k in range(3)]
+        rgb = [np.ascontiguousarray(colors[:, k]) for k in range(3)] \
+            if colors is not None else None
+        ijk = self._voxel_coords(xyz)
+        lo = np.array([a.min() for a in ijk])
+        hi = np.array([a.max() for a in ijk])
+        self._check_range(lo, hi)
+        if not self._sorted and not self._fit_grid(lo, hi):
+            self._grid = None  # the reduction decides on the whole buffer, as without eager
+        return xyz, rgb, ijk, lo, hi
+
+    def _voxel_coords(self, xyz: list[np.ndarray]) -> list[np.ndarray]:
         inv = 1.0 / self.voxel_size_m
         ijk = []
         for x in xyz:
             q = x * inv
             np.floor(q, out=q)
             ijk.append(q.astype(np.int64))
-        lo = np.array([a.min() for a in ijk])
-        hi = np.array([a.max() for a in ijk])
+        return ijk
+
+    def _check_range(self, lo: np.ndarray, hi: np.ndarray) -> None:
         if lo.min() < -_OFFSET or hi.max() >= _OFFSET:
             raise InputError(f"points beyond +-{_OFFSET * self.voxel_size_m:.0f} m cannot be "
                              f"fused at {self.voxel_size_m} m voxels",
                              hint="check the units (metres)")
+
+    def _flush(self) -> None:
+        if not self._buf:
+            return
+        if self.eager:
+            buf = self._buf
+            xyz = [np.concatenate([b[0][k] for b in buf]) for k in range(3)]
+            rgb = [np.concatenate([b[1][k] for b in buf]) for k in range(3)] \
+                if self._has_color else None
+            ijk = [np.concatenate([b[2][k] for b in buf]) for k in range(3)]
+            lo = np.min([b[3] for b in buf], axis=0)
+            hi = np.max([b[4] for b in buf], axis=0)
+            self._buf, self._nbuf = [], 0
+        else:
+            # Per axis, contiguous: (n, 3) column reductions and strided arithmetic cost
+            # several times more than the same work on three 1-D arrays.
+            xyz = [np.concatenate([b[0][:, k] for b in self._buf]).astype(np.float64,
+                                                                          copy=False)
+                   for k in range(3)]
+            rgb = [np.concatenate([b[1][:, k] for b in self._buf]) for k in range(3)] \
+                if self._has_color else None
+            self._buf, self._nbuf = [], 0
+            ijk = self._voxel_coords(xyz)
+            lo = np.array([a.min() for a in ijk])
+            hi = np.array([a.max() for a in ijk])
+            self._check_range(lo, hi)
         if not self._sorted and not self._fit_grid(lo, hi):
             self._to_sorted()
         if self._sorted:

@@ -193,20 +193,77 @@ def in_hull_xy(xy: np.ndarray, hull: np.ndarray, margin_m: float) -> np.ndarray:
     return inside
 
 
+class SweepStream:
+    """One sweep processed as its frames are delivered: ``add(frame)`` while the arm moves
+    on to the next pose, ``finish()`` after the last.
+
+    Per frame, on delivery: back-projection into the base frame (the sensor's working depth
+    range, ``task.pixel_stride``) and the voxel fusion's per-sample work (``VoxelFusion``
+    with ``eager``: coordinates, voxel indices, the index grid grown to cover the frame).
+    After the last frame: the fusion's reduction, the crop to the initial hull, the subject
+    cluster (RUS §III-E: ``subject_mask``, a global region growing over the composite) and
+    Eq. 5 (``score_cloud``). The reduction runs on the same samples in the same order as
+    ``registration.composite.compose_frames``, so the composite, and every score, is the
+    one the batch path gives (tests/test_optimize.py checks both, number for number).
+
+    ``keep_points``: also keep each frame's back-projected (points, colours) in
+    ``frame_points`` (the replay optimiser's frame bank, ``rus.optimizer_replay``)."""
+
+    def __init__(self, task: SweepTask, keep_points: bool = False):
+        from surfcli.registration.composite import CompositeConfig, VoxelFusion, _Rays
+        from surfcli.rig.sim.sensors import get_sensor
+
+        self.task = task
+        sensor = get_sensor(task.sensor)  # depths outside its working range are not measurements
+        self.config = CompositeConfig(voxel_size_m=task.voxel_size_m,
+                                      pixel_stride=task.pixel_stride,
+                                      min_depth_m=sensor.min_range,
+                                      max_depth_m=sensor.max_range, cluster=False).check()
+        self.fusion = VoxelFusion(task.voxel_size_m, eager=True)
+        self._rays = _Rays()
+        self.frames = 0
+        self.frame_points: list[tuple[np.ndarray, np.ndarray]] | None = \
+            [] if keep_points else None
+
+    def add(self, frame) -> None:
+        """Back-project and fuse one frame (in the pose the rig reports)."""
+        from surfcli.registration.composite import frame_points
+        from surfcli.runs.frame import frame_pose
+
+        pts, col = frame_points(frame.depth_m, frame.color, frame.K,
+                                frame_pose(frame, self.config.pose), self.config.pixel_stride,
+                                self.config.min_depth_m, self.config.max_depth_m, self._rays)
+        self.add_points(pts, col)
+
+    def add_points(self, pts: np.ndarray, col: np.ndarray | None) -> None:
+        """Fuse one frame's back-projected samples (a replayed frame of the bank)."""
+        self.fusion.add(pts, col)
+        self.frames += 1
+        if self.frame_points is not None:
+            self.frame_points.append((pts, col))
+
+    def finish(self) -> tuple[Any, np.ndarray, dict[str, Any]]:
+        """(composite Cloud, subject mask, metrics) of the frames added (``process_frames``)."""
+        return process_cloud(self.fusion.result(), self.task)
+
+
 def process_frames(frames, task: SweepTask) -> tuple[Any, np.ndarray, dict[str, Any]]:
-    """Composite → subject cluster → Eq. 5 of already captured ``frames``.
+    """Composite → subject cluster → Eq. 5 of already captured ``frames`` (the batch path:
+    a ``SweepStream`` fed every frame, then finished).
 
     Returns (composite Cloud, subject mask, metrics dict). Raises NoAnswerError when no frame
     holds depth (an empty sweep) or localize finds no subject."""
-    from surfcli.registration.composite import CompositeConfig, compose_frames
-    from surfcli.rig.sim.sensors import get_sensor
+    stream = SweepStream(task)
+    for f in frames:
+        stream.add(f)
+    return stream.finish()
+
+
+def process_cloud(cloud, task: SweepTask) -> tuple[Any, np.ndarray, dict[str, Any]]:
+    """Subject cluster → Eq. 5 of a sweep's composite ``cloud`` (``process_frames``)."""
     from surfcli.rus.evaluation_score import score_cloud
     from surfcli.rus.subject_cluster import subject_mask
 
-    sensor = get_sensor(task.sensor)  # depths outside its working range are not measurements
-    cloud, _ = compose_frames(frames, CompositeConfig(
-        voxel_size_m=task.voxel_size_m, pixel_stride=task.pixel_stride,
-        min_depth_m=sensor.min_range, max_depth_m=sensor.max_range, cluster=False))
     if len(cloud) < 100:
         raise NoAnswerError(f"empty sweep: {len(cloud)} points in the composite (every frame "
                             "closer than the sensor's minimum range or out of its view)")
@@ -234,9 +291,30 @@ def score_frames(frames, task: SweepTask, seed: int) -> dict[str, Any]:
     simulated rig gives them); never raises for a failed sweep (status says why). Sets
     ``process_s``."""
     t1 = time.perf_counter()
+    stream = SweepStream(task)
+    try:
+        for f in frames:
+            stream.add(f)
+    except InputError as exc:  # a frame beyond the fusion's range
+        return _failed(exc) | {"process_s": time.perf_counter() - t1}
+    out = finish_stream(stream, task, seed)
+    out["process_s"] = time.perf_counter() - t1
+    return out
+
+
+def _failed(exc: Exception) -> dict[str, Any]:
+    return {"status": "empty" if "empty sweep" in str(exc) else "no_subject",
+            "message": str(exc)}
+
+
+def finish_stream(stream: SweepStream, task: SweepTask, seed: int) -> dict[str, Any]:
+    """The row of a sweep whose frames are all in ``stream``: its metrics and (at most
+    ``task.keep_points``) subject points, or a failed status; ``finish_s``: the seconds this
+    took after the last frame."""
+    t0 = time.perf_counter()
     out: dict[str, Any] = {"status": "ok"}
     try:
-        cloud, mask, metrics = process_frames(frames, task)
+        cloud, mask, metrics = stream.finish()
         out.update(metrics)
         sub = cloud.points[mask]
         col = cloud.colors[mask] if cloud.colors is not None else None
@@ -246,29 +324,41 @@ def score_frames(frames, task: SweepTask, seed: int) -> dict[str, Any]:
         out["subject_points"] = sub.astype(np.float32)
         out["subject_colors"] = col
     except (NoAnswerError, InputError) as exc:  # InputError: a degenerate cloud for Eq. 3
-        out.update(status="empty" if "empty sweep" in str(exc) else "no_subject",
-                   message=str(exc))
-    out["process_s"] = time.perf_counter() - t1
+        out.update(_failed(exc))
+    out["finish_s"] = time.perf_counter() - t0
     return out
 
 
-def evaluate_agent(task: SweepTask, coeffs: np.ndarray, seed: int) -> dict[str, Any]:
-    """Run and score one sweep; never raises for a failed sweep (status says why)."""
+def evaluate_agent(task: SweepTask, coeffs: np.ndarray, seed: int,
+                   keep_frames: bool = False) -> dict[str, Any]:
+    """Run and score one sweep, each frame processed as it is delivered (``SweepStream``);
+    never raises for a failed sweep (status says why). ``capture_s``: the rig's time,
+    ``process_s``: the processing's (per frame and after the last), ``finish_s``: after the
+    last frame only. ``keep_frames``: the row's ``frame_points`` holds every frame's
+    back-projected samples (the replay optimiser's bank)."""
     t0 = time.perf_counter()
     plan = plan_sweep(coeffs, task.start_xy, task.end_xy, task.z_ref_m, task.step_m,
                       task.height_range_m)
+    cap_s = proc_s = 0.0
     try:
+        stream = SweepStream(task, keep_points=keep_frames)
         rig = _rig(task, seed)
-        frames = []
         for i, pose in enumerate(plan.scene_T_cam):
+            t = time.perf_counter()
             rig.move_camera(pose)
-            frames.append(rig.capture(index=i, timestamp=0.0))
+            frame = rig.capture(index=i, timestamp=0.0)
+            t1 = time.perf_counter()
+            cap_s += t1 - t
+            stream.add(frame)  # while the arm would move on to the next pose
+            proc_s += time.perf_counter() - t1
     except (NoAnswerError, InputError) as exc:
-        return {"status": "empty" if "empty sweep" in str(exc) else "no_subject",
-                "message": str(exc), "capture_s": time.perf_counter() - t0, "process_s": 0.0}
-    t1 = time.perf_counter()
-    out = score_frames(frames, task, seed)
-    out["capture_s"] = t1 - t0
+        return _failed(exc) | {"capture_s": time.perf_counter() - t0 - proc_s,
+                               "process_s": proc_s}
+    out = finish_stream(stream, task, seed)
+    out["capture_s"] = cap_s
+    out["process_s"] = proc_s + out["finish_s"]
+    if keep_frames:
+        out["frame_points"] = stream.frame_points
     return out
 
 

@@ -415,3 +415,53 @@ def test_streamed_sweep_equals_the_batch_composite_path(tmp_path):
     assert np.array_equal(fused[0].points, fused[1].points)
     assert np.array_equal(fused[0].colors, fused[1].colors)
     assert np.array_equal(fused[0].attributes["count"], fused[1].attributes["count"])
+
+
+# -- the replay optimiser -------------------------------------------------------------------
+
+def _replay_run(replay: bool, seed: int = 0):
+    """ReplayOpt on a known landscape: a sweep's quality is -(mean height - 0.30)^2 over its
+    path positions plus noise; a replayed composite is scored from the heights its frames
+    were recorded at (each fake frame's one point carries its height), without noise."""
+    from surfcli.rus.optimizer_replay import ReplayConfig, ReplayOpt, lattice_init
+
+    lo, hi = 0.18, 0.36
+    w = hi - lo
+    s = np.linspace(0, 1, 9)
+    opt = ReplayOpt([lo, -w / 2, -w / 2, -w / 2, -w / 2], [hi, w / 2, w / 2, w / 2, w / 2],
+                    ReplayConfig(replay=replay), seed=seed, init_x=lattice_init(lo, hi, 4))
+    opt.plan = lambda x: np.clip(eq6_heights(x, s), lo, hi)
+    quality = lambda h: -(np.mean(h) - 0.30) ** 2  # noqa: E731
+    opt.evaluate = lambda jobs: [quality([f[0][0, 2] for f in frames]) for frames in jobs]
+    rng = np.random.default_rng(seed)
+    while not opt.done:
+        X = opt.ask()
+        y = []
+        for x in X:
+            h = opt.plan(x)
+            y.append(quality(h) + 1e-5 * rng.standard_normal())
+            opt.add_frames(x, [(np.array([[0.0, 0.0, v]]), None) for v in h])
+        opt.tell(X, np.array(y))
+    return opt
+
+
+def test_replay_optimiser_uses_replayed_frames_within_its_budget():
+    """The replay optimiser spends exactly its 10 sweeps, starts with the constant lattice
+    (the prior), evaluates candidates on the bank's frames (every replayed frame's height
+    is the nearest recorded one), and its kept trajectory is nearer the known optimum than
+    the lattice's best constant (0.2925 m, 0.0075 m off); it is deterministic per seed."""
+    opt = _replay_run(True)
+    assert opt.n_told == 10 and len(opt.bank.entries) == 10 * 9
+    assert [x[0] for x in opt.X[:4]] == pytest.approx([0.2025, 0.2475, 0.2925, 0.3375])
+    assert opt.virtual and {v["fidelity"] for v in opt.virtual} == {"low", "full"}
+    # a replayed frame is at most half the lattice spacing (2.25 cm) from the candidate
+    first = [v for v in opt.virtual if v["search"] == 1]  # after the lattice
+    assert max(v["height_error_m"] for v in first) <= 0.0225 + 1e-9
+    best = opt.X[opt.recommend()]
+    h = opt.plan(best)
+    assert abs(np.mean(h) - 0.30) < 0.0075
+    again = _replay_run(True)
+    assert np.array_equal(np.array(again.X), np.array(opt.X))
+    # the ablation switch: no replayed evaluation at all
+    off = _replay_run(False)
+    assert off.n_told == 10 and not off.virtual

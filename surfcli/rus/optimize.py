@@ -35,9 +35,10 @@ from surfcli.errors import InputError, NoAnswerError, SafetyError, UnreachableEr
 from surfcli.rus.cem import CEM, CEMConfig
 from surfcli.rus.localize import LocalizeConfig
 from surfcli.rus.optimizer_bo import BayesOpt, BOConfig, ConstantGrid
+from surfcli.rus.optimizer_replay import ReplayConfig, ReplayOpt, lattice_init
 from surfcli.rus.sweep_trajectory import PAPER_HEIGHT_RANGE_M, SweepPlan, plan_sweep
 
-OPTIMIZERS = ("cem", "bo", "constant")
+OPTIMIZERS = ("cem", "bo", "constant", "replay")
 NOT_RUN = ("unreachable", "refused")
 """Statuses of agents that were never swept: unreachable on the robot model, refused by the
 hardware rig's safety envelope."""
@@ -49,14 +50,18 @@ class OptimizeConfig:
     """Configuration of ``surfcli optimize`` (written to ``config/optimize.json``)."""
 
     optimizer: str = "cem"
-    """``cem`` (the paper's, §III-G), ``bo`` (Bayesian optimisation, fewer sweeps) or
-    ``constant`` (constant heights on a grid: Table I and the baselines)."""
+    """``cem`` (the paper's, §III-G), ``bo`` (Bayesian optimisation, fewer sweeps),
+    ``constant`` (constant heights on a grid: Table I and the baselines) or ``replay`` (10
+    sweeps: a constant-height lattice, then candidates evaluated on its replayed frames,
+    ``rus.optimizer_replay``)."""
     seed: int = 0
     """Seed of the optimiser's draws and of every agent's sensor noise."""
     cem: CEMConfig = field(default_factory=CEMConfig)
     """CEM settings (N_agents 10, N_best 3, N_epochs 7; §III-G)."""
     bo: BOConfig = field(default_factory=BOConfig)
     """Bayesian optimisation settings."""
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    """Replay-optimiser settings (``optimizer = replay``)."""
     constant_heights_m: tuple[float, ...] | None = None
     """``constant``: heights to sweep; default every 1 cm over the range."""
     height_range_m: tuple[float, float] | None = None
@@ -188,8 +193,15 @@ def in_hull_xy(xy: np.ndarray, hull: np.ndarray, margin_m: float) -> np.ndarray:
     ok = np.linalg.norm(e, axis=1) > 1e-12
     hull, e = hull[ok], e[ok]
     nrm = np.stack([e[:, 1], -e[:, 0]], 1) / np.linalg.norm(e, axis=1, keepdims=True)  # outward
-    d = np.einsum("nkj,kj->nk", xy[idx, None, :] - hull[None], nrm)
-    inside[idx] = np.all(d <= margin_m, axis=1)
+    # one edge at a time on 1-D arrays: no (n, k, 2) temporary; the same products and sum,
+    # (x - hx) nx + (y - hy) ny, as the einsum over the pair, bit for bit
+    x, y = xy[idx, 0], xy[idx, 1]
+    keep = np.ones(len(idx), bool)
+    for k in range(len(hull)):
+        d = (x - hull[k, 0]) * nrm[k, 0]
+        d += (y - hull[k, 1]) * nrm[k, 1]
+        keep &= d <= margin_m
+    inside[idx] = keep
     return inside
 
 
@@ -286,12 +298,13 @@ def process_cloud(cloud, task: SweepTask) -> tuple[Any, np.ndarray, dict[str, An
                          "n_subject": int(mask.sum())}
 
 
-def score_frames(frames, task: SweepTask, seed: int) -> dict[str, Any]:
+def score_frames(frames, task: SweepTask, seed: int, keep_frames: bool = False
+                 ) -> dict[str, Any]:
     """Composite, cluster and score captured ``frames`` (poses in the scene frame, as the
     simulated rig gives them); never raises for a failed sweep (status says why). Sets
-    ``process_s``."""
+    ``process_s`` (and ``frame_points`` with ``keep_frames``, as ``evaluate_agent``)."""
     t1 = time.perf_counter()
-    stream = SweepStream(task)
+    stream = SweepStream(task, keep_points=keep_frames)
     try:
         for f in frames:
             stream.add(f)
@@ -299,6 +312,8 @@ def score_frames(frames, task: SweepTask, seed: int) -> dict[str, Any]:
         return _failed(exc) | {"process_s": time.perf_counter() - t1}
     out = finish_stream(stream, task, seed)
     out["process_s"] = time.perf_counter() - t1
+    if keep_frames:
+        out["frame_points"] = stream.frame_points
     return out
 
 
@@ -385,6 +400,12 @@ def _evaluate_star(args):
     return evaluate_agent(*args)
 
 
+def _replayed_star(args):
+    from surfcli.rus.optimizer_replay import score_replayed
+
+    return score_replayed(*args)
+
+
 # -- the loop -----------------------------------------------------------------------------
 
 @dataclass
@@ -421,6 +442,9 @@ class OptimizeResult:
     ``gp_mean`` (noise-aware BO: the highest GP posterior mean among the scored sweeps)."""
     model_score: float | None = None
     """``gp_mean``: the GP's posterior mean score of ``best`` (less lucky than its sweep's)."""
+    replayed: list[dict[str, Any]] | None = None
+    """``replay``: every replayed (not swept) evaluation: search, epoch, fidelity, coeffs,
+    score and the largest height error of its replayed frames."""
 
     def repeats(self, row: dict[str, Any]) -> list[float]:
         """Scores of every scored sweep with the same coefficients as ``row``."""
@@ -460,7 +484,13 @@ class OptimizeResult:
                          "height_max_m": b["h_max"], "selected_by": self.selected_by,
                          "model_score": self.model_score, "sweeps_of_it": len(self.repeats(b)),
                          "mean_score_of_its_sweeps": float(np.mean(self.repeats(b)))},
-                "per_round": self.round_stats()}
+                "per_round": self.round_stats()} | ({} if self.replayed is None else {
+                    "replayed": {"evaluations": len(self.replayed),
+                                 "low_fidelity": sum(v["fidelity"] == "low"
+                                                     for v in self.replayed),
+                                 "max_height_error_m": max((v["height_error_m"] or 0.0
+                                                            for v in self.replayed),
+                                                           default=None)}})
 
 
 class Reacher:
@@ -530,6 +560,11 @@ def make_optimizer(config: OptimizeConfig, lo: float, hi: float):
         init = [np.array([lo + (k + 0.5) / n0 * w, 0, 0, 0, 0]) for k in range(n0)]
         return BayesOpt([lo, -w / 2, -w / 2, -w / 2, -w / 2], [hi, w / 2, w / 2, w / 2, w / 2],
                         config.bo, seed=config.seed, init_x=init)
+    if config.optimizer == "replay":
+        w = hi - lo
+        return ReplayOpt([lo, -w / 2, -w / 2, -w / 2, -w / 2], [hi, w / 2, w / 2, w / 2, w / 2],
+                         config.replay, seed=config.seed,
+                         init_x=lattice_init(lo, hi, config.replay.n_init))
     hs = config.constant_heights_m or tuple(np.round(np.arange(lo, hi + 1e-9, 0.01), 4))
     return ConstantGrid(hs)
 
@@ -574,6 +609,15 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     best_row, best_plan = None, None
     pool = (ProcessPoolExecutor(config.workers, initializer=_worker_init)
             if config.workers > 1 and runner is None else None)
+    keep = bool(getattr(opt, "wants_frames", False))
+    if keep:  # the replay optimiser: candidates' heights, and replayed composites scored
+        opt.plan = lambda x: plan_sweep(x, task.start_xy, task.end_xy, task.z_ref_m,
+                                        task.step_m, (lo, hi)).heights_m
+        jobs_of = lambda frames: [(task, f) for f in frames]  # noqa: E731
+        opt.evaluate = lambda frames: list(pool.map(_replayed_star, jobs_of(frames)) if pool
+                                           else map(_replayed_star, jobs_of(frames)))
+        if runner is not None and hasattr(runner, "keep_frames"):
+            runner.keep_frames = True
     try:
         rnd = 0
         while not opt.done:
@@ -585,7 +629,8 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
             reach = [reacher.check(p.scene_T_cam) for p in plans]
             seeds = [int(np.random.SeedSequence([config.seed, rnd, k]).generate_state(1)[0])
                      for k in range(len(X))]
-            jobs = [(task, X[k], seeds[k]) for k in range(len(X)) if reach[k][0]]
+            jobs = [(task, X[k], seeds[k]) + ((True,) if keep else ())
+                    for k in range(len(X)) if reach[k][0]]
             if runner is not None:  # one at a time, as each row is reached (one arm)
                 results = (runner(rnd, k, X[k], seeds[k], plans[k]) for k in range(len(X))
                            if reach[k][0])
@@ -610,6 +655,8 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
                 else:
                     res = next(results)
                     pts, cols = res.pop("subject_points", None), res.pop("subject_colors", None)
+                    if keep:
+                        opt.add_frames(x, res.pop("frame_points", None))
                     robot_s = res.pop("robot_s", None)
                     row.update(res)
                     row["robot_s"] = robot_seconds(plan, config) if robot_s is None else robot_s
@@ -647,7 +694,8 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
         if pool:
             pool.shutdown(cancel_futures=True)
     selected_by, model_score = "max_score", None
-    if hasattr(opt, "recommend") and getattr(opt.config, "noise_aware", False):
+    if hasattr(opt, "recommend") and (getattr(opt.config, "noise_aware", False)
+                                      or isinstance(opt, ReplayOpt)):
         # BO: the trajectory with the highest GP posterior mean, not the luckiest sweep
         k = opt.recommend()
         if k >= 0:
@@ -656,7 +704,7 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     return OptimizeResult(rows=rows, best=best_row, best_plan=best_plan, rounds=rnd,
                           converged_at=getattr(opt, "converged_at", None), clouds=clouds,
                           height_range_m=(lo, hi), config=config, selected_by=selected_by,
-                          model_score=model_score)
+                          model_score=model_score, replayed=getattr(opt, "virtual", None))
 
 
 # -- the hardware rig ------------------------------------------------------------------
@@ -704,6 +752,7 @@ class HardwareSweeps:
         self.rig, self.run, self.task = rig, run, task
         self.depth_scale, self.capture_config = depth_scale, capture_config
         self.on_frame = on_frame
+        self.keep_frames = False  # the replay optimiser's bank (``optimize_sweep`` sets it)
         self.captures: list[Any] = []  # CaptureResult of every recorded sweep
 
     def base_poses(self, plan: SweepPlan) -> np.ndarray:
@@ -745,7 +794,7 @@ class HardwareSweeps:
         scene_T_base = inv(self.rig.base_T_scene)
         for f in frames:  # process in the scene frame, as the simulated sweeps are
             f.base_T_cam = scene_T_base @ f.base_T_cam
-        out = score_frames(frames, self.task, seed)
+        out = score_frames(frames, self.task, seed, keep_frames=self.keep_frames)
         out.update(capture_s=t1 - t0, robot_s=res.seconds_robot, capture=name)
         return out
 
@@ -795,7 +844,9 @@ def plan_first_round(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
         out.append(row)
     n_ok = sum(r["status"] == "ok" for r in out)
     rounds = config.cem.n_epochs if config.optimizer == "cem" else (
-        math.ceil(config.bo.budget / max(1, len(X))) if config.optimizer == "bo" else 1)
+        math.ceil(config.bo.budget / max(1, len(X))) if config.optimizer == "bo" else
+        1 + math.ceil((config.replay.budget - len(X)) / config.replay.batch)
+        if config.optimizer == "replay" else 1)
     first_min = sum(r["robot_s"] for r in out) / 60.0
     return {"dry_run": True, "sent": 0, "optimizer": config.optimizer, "seed": config.seed,
             "round": 0, "sweeps": len(out), "permitted": n_ok,

@@ -159,7 +159,8 @@ def run(run, config: Config) -> StageResult:
         console.info(f"optimize ({optimizer}): sweep {math.dist(start[:2], end[:2]):.3f} m, "
                      f"heights {task.height_range_m[0]:.3f}-{task.height_range_m[1]:.3f} m "
                      f"above the subject's top (z = {task.z_ref_m:.3f} m)")
-        total = {"cem": cfg.cem.n_epochs * cfg.cem.n_agents, "bo": cfg.bo.budget}.get(optimizer)
+        total = {"cem": cfg.cem.n_epochs * cfg.cem.n_agents, "bo": cfg.bo.budget,
+                 "replay": cfg.replay.budget}.get(optimizer)
         with console.progress("agents", total) as bar:
             def on_round(r, k):
                 bar.update(description=f"{'epoch' if optimizer == 'cem' else 'round'} {r}: "

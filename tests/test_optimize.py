@@ -404,8 +404,12 @@ def test_streamed_sweep_equals_the_batch_composite_path(tmp_path):
     c2, m2, _ = om.process_frames(frames, task)
     assert np.array_equal(c2.points, cloud.points) and np.array_equal(c2.colors, cloud.colors)
     assert np.array_equal(m2, mask)
-    # several reductions (buffer smaller than a frame's samples): eager == batch
+    # a replay of the sweep's own frames (the replay optimiser's bank) is that sweep
+    from surfcli.rus.optimizer_replay import score_replayed
+
     pts = [fp for fp in streamed["frame_points"]]
+    assert len(pts) == len(plan.s) and score_replayed(task, pts) == streamed["score"]
+    # several reductions (buffer smaller than a frame's samples): eager == batch
     fused = []
     for eager in (False, True):
         f = VoxelFusion(0.002, buffer_points=8_000, eager=eager)

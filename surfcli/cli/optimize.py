@@ -22,7 +22,8 @@ from surfcli.stages.optimize import RIGS, Config
 @field_option(Config, "replay_from", "--from", type=click.Path(file_okay=False))
 @field_option(O, "optimizer", "--optimizer", type=click.Choice(OPTIMIZERS),
               help="cem: the paper's (70 sweeps); bo: Bayesian optimisation (20); constant: "
-                   "constant heights on a grid.")
+                   "constant heights on a grid; replay: 10 sweeps, candidates evaluated on "
+                   "replayed frames of earlier sweeps (docs/optimize.md).")
 @field_option(O, "robot", "--robot", type=click.Choice([*ROBOTS, "free"], case_sensitive=False))
 @field_option(Config, "rig_file", "--rig-file", type=click.Path(dir_okay=False))
 @field_option(O, "seed", "--seed", type=int)

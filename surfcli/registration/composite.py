@@ -160,11 +160,10 @@ class VoxelFusion:
         Largest dense index grid (4 bytes per cell; default 2^25 cells, 128 MB).
     eager : bool
         Do each batch's per-sample work when it is added (per-axis float64 copies, voxel
-        coordinates, the index grid grown to cover it) instead of at the reduction, so that
-        a sweep processed as its frames arrive has little left after the last one
-        (``rus.optimize.SweepStream``). The result is the same: the reduction still runs on
-        the same buffered samples in the same order, and a voxel's slot depends on the
-        samples' order only, not on the grid's extent.
+        coordinates, their bounds) instead of at the reduction, so that a sweep processed as
+        its frames arrive has less left after the last one (``rus.optimize.SweepStream``).
+        The result is the same, bit for bit: the reduction still runs on the same buffered
+        samples in the same order, with the grid fitted to the same bounds.
     """
 
     def __init__(self, voxel_size_m: float, buffer_points: int = 1_000_000,
@@ -268,7 +267,7 @@ class VoxelFusion:
 
     def _prepare(self, points: np.ndarray, colors: np.ndarray | None):
         """``eager``: one batch's per-axis float64 coordinates, colours and voxel
-        coordinates, its (lo, hi), and the grid grown to cover it."""
+        coordinates, and their (lo, hi)."""
         xyz = [np.ascontiguousarray(points[:, k], dtype=np.float64) for k in range(3)]
         rgb = [np.ascontiguousarray(colors[:, k]) for k in range(3)] \
             if colors is not None else None
@@ -276,8 +275,6 @@ class VoxelFusion:
         lo = np.array([a.min() for a in ijk])
         hi = np.array([a.max() for a in ijk])
         self._check_range(lo, hi)
-        if not self._sorted and not self._fit_grid(lo, hi):
-            self._grid = None  # the reduction decides on the whole buffer, as without eager
         return xyz, rgb, ijk, lo, hi
 
     def _voxel_coords(self, xyz: list[np.ndarray]) -> list[np.ndarray]:

@@ -2,9 +2,9 @@
 optimised sweep against constant heights on the simulated leg (issue 7).
 
 Environment knobs (the defaults keep the total under 10 minutes on 2 shared cores):
-``BENCH_OPT_SEEDS`` (default 1), ``BENCH_OPT_SHAPES`` (comma list of leg, cyl45, cyl80;
-default ``leg``), ``BENCH_OPT_STEP`` (sweep step, 0.04 m), ``BENCH_OPT_CEM_EPOCHS`` (7),
-``BENCH_OPT_CONSTANT`` (1: the constant-height/F-score comparison on the leg),
+``BENCH_OPT_SEEDS`` (default 1; 0: the per-sweep processing rows only), ``BENCH_OPT_SHAPES``
+(comma list of leg, cyl45, cyl80; default ``leg``), ``BENCH_OPT_STEP`` (sweep step, 0.04 m),
+``BENCH_OPT_CEM_EPOCHS`` (7), ``BENCH_OPT_CONSTANT`` (1: the constant-height/F-score comparison on the leg),
 ``BENCH_OPT_REEVAL`` (4; the recipe uses 8): fresh noise seeds on which each optimiser's chosen
 trajectory is swept again, the primary BO/CEM figure (docs/optimize.md: the winner's curse).
 The issue's sweeps-to-target study asks for 5 seeds × 3 shapes: ``recipes/sweeps_to_target.sh``
@@ -161,6 +161,8 @@ def run() -> list[dict]:
                 "note": "cropped vs whole-composite subject mask, cylinder sweeps at 0.18, "
                         f"0.265, 0.35 m; max |score difference| {max(dscore):.4f}"})
 
+    if seeds == 0:  # BENCH_OPT_SEEDS=0: the processing rows only
+        return out
     # 2. sweeps-to-target: CEM (70) vs BO (20) on the same phantom and seed
     from concurrent.futures import ProcessPoolExecutor
 

@@ -195,8 +195,10 @@ def table() -> list[dict]:
         lines.append(
             f"| {shape} s{seed} | {ref:.4f} | {base:.4f} | {r['fresh_mean']:.4f} | "
             f"{ratio * 100:.1f} % | {share(r['fresh_mean']) * 100:.0f} % (gain "
-            f"{gain:+.4f}) | {r['prior_fresh_mean']:.4f}, {share(r['prior_fresh_mean']) * 100:.0f} % | "
-            + (f"{nr['fresh_mean']:.4f}, {share(nr['fresh_mean']) * 100:.0f} % | " if nr else "- | ")
+            f"{gain:+.4f}) | {r['prior_fresh_mean']:.4f}, "
+            f"{share(r['prior_fresh_mean']) * 100:.0f} % | "
+            + (f"{nr['fresh_mean']:.4f}, {share(nr['fresh_mean']) * 100:.0f} % | " if nr
+               else "- | ")
             + f"{err:.4f} ({len(ap)}) |")
         n += 1
     print("\n".join(lines), file=sys.stderr)

@@ -61,6 +61,12 @@ def _fresh(pool, task, coeffs):
     return float(np.nanmean(s)), [float(v) for v in s]
 
 
+def _sweeps_to(scores, target):
+    best = np.fmax.accumulate(np.where(np.isfinite(scores), scores, -np.inf))
+    hit = np.flatnonzero(best >= target)
+    return int(hit[0]) + 1 if len(hit) else None
+
+
 def _coef(row):
     return [float(row[f"a{i}"]) for i in range(5)]
 
@@ -171,9 +177,9 @@ def table() -> list[dict]:
     """The per-run table (markdown, on stderr) and the summary bench rows."""
     lines = ["| run | CEM 70 fresh | 26.5 cm fresh | replay 10 fresh | replay/CEM | share of "
              "CEM's gain | prior (4) fresh, share | no replay (10) fresh, share | replayed "
-             "vs real, mean abs |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    ratios, shares, pshares, nshares, n = [], [], [], [], 0
+             "vs real, mean abs (n) | sweeps to 99 % of CEM, fresh | in loop |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    ratios, shares, pshares, nshares, hits, n = [], [], [], [], [], 0
     gains = []
     for shape, seed in _runs():
         c, r = _load(f"cem_{shape}_s{seed}.json"), _load(f"replay_{shape}_s{seed}.json")
@@ -190,6 +196,10 @@ def table() -> list[dict]:
         gains.append(gain)
         if nr:
             nshares.append(share(nr["fresh_mean"]))
+        hit = (4 if r["prior_fresh_mean"] >= 0.99 * ref else
+               10 if r["fresh_mean"] >= 0.99 * ref else "not reached")
+        hits.append(hit)
+        loop = _sweeps_to(np.array(r["scores"], float), 0.99 * c["best_in_loop"])
         ap = r.get("approximation") or []
         err = np.mean([abs(a - b) for a, b, _ in ap]) if ap else float("nan")
         lines.append(
@@ -199,7 +209,7 @@ def table() -> list[dict]:
             f"{share(r['prior_fresh_mean']) * 100:.0f} % | "
             + (f"{nr['fresh_mean']:.4f}, {share(nr['fresh_mean']) * 100:.0f} % | " if nr
                else "- | ")
-            + f"{err:.4f} ({len(ap)}) |")
+            + f"{err:.4f} ({len(ap)}) | {hit} | {loop or 'not reached'} |")
         n += 1
     print("\n".join(lines), file=sys.stderr)
     if not n:
@@ -208,7 +218,9 @@ def table() -> list[dict]:
     return [{"name": "optimize.replay10_vs_cem70_fresh_noise_mean",
              "value": round(float(ratios.mean()) * 100, 1), "unit": "%", "target": ">= 99",
              "note": f"{n} runs; min {ratios.min() * 100:.1f} %, {int((ratios >= 0.99).sum())}"
-                     f"/{n} runs >= 99 %; {REEVAL} fresh noise seeds per trajectory"},
+                     f"/{n} runs >= 99 %; {REEVAL} fresh noise seeds per trajectory; sweeps "
+                     f"to 99 % of CEM's fresh score per run (4: the prior alone): "
+                     + ", ".join(str(h) for h in hits)},
             {"name": "optimize.replay10_share_of_cem_gain_median",
              "value": round(float(np.median(shares)) * 100, 0), "unit": "%", "target": "-",
              "note": f"share of CEM 70's fresh-noise gain over the 26.5 cm constant recovered "

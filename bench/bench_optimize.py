@@ -126,27 +126,31 @@ def run() -> list[dict]:
     # streamed: the frames fused as they arrive; what is left after the last frame
     from surfcli.rus.optimize import SweepStream
 
-    adds, fins, same = [], [], True
+    adds, fins, fin_cpu, add_cpu = [], [], [], []
     for _ in range(3):
         st = SweepStream(task)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for f in frames:
             st.add(f)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         _, _, rs = st.finish()
         fins.append(time.perf_counter() - t1)
+        fin_cpu.append(time.process_time() - c1)
         adds.append((t1 - t0) / len(frames))
+        add_cpu.append((c1 - c0) / len(frames))
     _, _, rb = process_frames(frames, task)
     same = all(rs[k] == rb[k] for k in rb)
     fin = statistics.median(fins)
     out.append({"name": "optimize.sweep_result_latency_after_last_frame",
                 "value": round(fin, 3), "unit": "s", "target": "<= 0.3",
                 "note": f"SweepStream, the same 40 cm sweep ({len(frames)} frames): per frame "
-                        f"on delivery {statistics.median(adds) * 1000:.0f} ms (back-projection, "
-                        f"the fusion's per-sample work), after the last frame {fin:.2f} s "
-                        f"(fusion reduction, crop, subject cluster, Eq. 5), against "
-                        f"{tim['crop'][0]:.2f} s for the whole batch processing; scores equal to "
-                        f"the batch path's: {same}; median of 3; {load()}"})
+                        f"on delivery {statistics.median(adds) * 1000:.0f} ms wall, "
+                        f"{statistics.median(add_cpu) * 1000:.0f} ms CPU (back-projection, the "
+                        f"fusion's per-sample work); after the last frame {fin:.2f} s wall, "
+                        f"{statistics.median(fin_cpu):.2f} s CPU (fusion reduction, crop, "
+                        f"subject cluster, Eq. 5), against {tim['crop'][0]:.2f} s wall, "
+                        f"{tim['crop'][1]:.2f} s CPU for the whole batch processing; scores "
+                        f"equal to the batch path's: {same}; median of 3; {load()}"})
     # the crop must not change the subject: IoU of the masks and score difference
     ious, dscore = [], []
     for h in (0.18, 0.265, 0.35):

@@ -2,9 +2,9 @@
 optimised sweep against constant heights on the simulated leg (issue 7).
 
 Environment knobs (the defaults keep the total under 10 minutes on 2 shared cores):
-``BENCH_OPT_SEEDS`` (default 1), ``BENCH_OPT_SHAPES`` (comma list of leg, cyl45, cyl80;
-default ``leg``), ``BENCH_OPT_STEP`` (sweep step, 0.04 m), ``BENCH_OPT_CEM_EPOCHS`` (7),
-``BENCH_OPT_CONSTANT`` (1: the constant-height/F-score comparison on the leg),
+``BENCH_OPT_SEEDS`` (default 1; 0: the per-sweep processing rows only), ``BENCH_OPT_SHAPES``
+(comma list of leg, cyl45, cyl80; default ``leg``), ``BENCH_OPT_STEP`` (sweep step, 0.04 m),
+``BENCH_OPT_CEM_EPOCHS`` (7), ``BENCH_OPT_CONSTANT`` (1: the constant-height/F-score comparison on the leg),
 ``BENCH_OPT_REEVAL`` (4; the recipe uses 8): fresh noise seeds on which each optimiser's chosen
 trajectory is swept again, the primary BO/CEM figure (docs/optimize.md: the winner's curse).
 The issue's sweeps-to-target study asks for 5 seeds × 3 shapes: ``recipes/sweeps_to_target.sh``
@@ -123,6 +123,34 @@ def run() -> list[dict]:
                 "note": f"the same, clustering the whole composite (before): wall "
                         f"{tim['full'][0]:.2f} s, CPU {tim['full'][1]:.2f} s; crop/full CPU "
                         f"{tim['crop'][1] / tim['full'][1]:.2f}"})
+    # streamed: the frames fused as they arrive; what is left after the last frame
+    from surfcli.rus.optimize import SweepStream
+
+    adds, fins, fin_cpu, add_cpu = [], [], [], []
+    for _ in range(3):
+        st = SweepStream(task)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for f in frames:
+            st.add(f)
+        t1, c1 = time.perf_counter(), time.process_time()
+        _, _, rs = st.finish()
+        fins.append(time.perf_counter() - t1)
+        fin_cpu.append(time.process_time() - c1)
+        adds.append((t1 - t0) / len(frames))
+        add_cpu.append((c1 - c0) / len(frames))
+    _, _, rb = process_frames(frames, task)
+    same = all(rs[k] == rb[k] for k in rb)
+    fin = statistics.median(fins)
+    out.append({"name": "optimize.sweep_result_latency_after_last_frame",
+                "value": round(fin, 3), "unit": "s", "target": "<= 0.3",
+                "note": f"SweepStream, the same 40 cm sweep ({len(frames)} frames): per frame "
+                        f"on delivery {statistics.median(adds) * 1000:.0f} ms wall, "
+                        f"{statistics.median(add_cpu) * 1000:.0f} ms CPU (back-projection, the "
+                        f"fusion's per-sample work); after the last frame {fin:.2f} s wall, "
+                        f"{statistics.median(fin_cpu):.2f} s CPU (fusion reduction, crop, "
+                        f"subject cluster, Eq. 5), against {tim['crop'][0]:.2f} s wall, "
+                        f"{tim['crop'][1]:.2f} s CPU for the whole batch processing; scores "
+                        f"equal to the batch path's: {same}; median of 3; {load()}"})
     # the crop must not change the subject: IoU of the masks and score difference
     ious, dscore = [], []
     for h in (0.18, 0.265, 0.35):
@@ -137,6 +165,8 @@ def run() -> list[dict]:
                 "note": "cropped vs whole-composite subject mask, cylinder sweeps at 0.18, "
                         f"0.265, 0.35 m; max |score difference| {max(dscore):.4f}"})
 
+    if seeds == 0:  # BENCH_OPT_SEEDS=0: the processing rows only
+        return out
     # 2. sweeps-to-target: CEM (70) vs BO (20) on the same phantom and seed
     from concurrent.futures import ProcessPoolExecutor
 

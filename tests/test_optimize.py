@@ -363,3 +363,109 @@ def test_localize_settings_of_the_run_reach_the_sweeps_clustering(tmp_path, monk
     (tmp_path / "run/config/localize.json").write_text("{")
     with pytest.raises(InputError):
         read_localize_config(run)
+
+
+# -- streamed sweep processing ---------------------------------------------------------------
+
+def test_streamed_sweep_equals_the_batch_composite_path(tmp_path):
+    """A sweep processed frame by frame as it is captured (``evaluate_agent``'s
+    ``SweepStream``) gives the composite and the scores of the batch path (all frames
+    captured first, ``registration.composite.compose_frames``, then clustered and scored),
+    number for number; a reduction split over several buffers (a small ``buffer_points``)
+    equals the non-eager fusion too."""
+    from surfcli.registration.composite import CompositeConfig, VoxelFusion, compose_frames
+    from surfcli.rig.sim.phantoms import make_phantom, write_phantom
+    from surfcli.rig.sim.sensors import get_sensor
+    from surfcli.rus import optimize as om
+
+    write_phantom(make_phantom("cylinder", seed=0, length=0.2), tmp_path / "cyl")
+    task = om.SweepTask(start_xy=(-0.1, 0.0), end_xy=(0.1, 0.0), z_ref_m=0.1, step_m=0.1,
+                        height_range_m=(0.18, 0.36), scene_dir=str(tmp_path / "cyl"),
+                        pixel_stride=5,
+                        crop_hull_xy=((-0.15, -0.06), (0.15, -0.06), (0.15, 0.06),
+                                      (-0.15, 0.06)), crop_margin_m=0.10)
+    coeffs, seed = np.array([0.25, 0.02, 0.0, -0.01, 0.0]), 7
+    streamed = om.evaluate_agent(task, coeffs, seed, keep_frames=True)
+    assert streamed["status"] == "ok" and streamed["finish_s"] <= streamed["process_s"]
+    # the batch path: capture everything, then the registration composite (not eager)
+    plan = plan_sweep(coeffs, task.start_xy, task.end_xy, task.z_ref_m, task.step_m,
+                      task.height_range_m)
+    rig = om._rig(task, seed)
+    frames = []
+    for i, p in enumerate(plan.scene_T_cam):
+        rig.move_camera(p)
+        frames.append(rig.capture(index=i, timestamp=0.0))
+    sensor = get_sensor(task.sensor)
+    cloud, _ = compose_frames(frames, CompositeConfig(
+        pixel_stride=5, min_depth_m=sensor.min_range, max_depth_m=sensor.max_range, cluster=False))
+    _, mask, metrics = om.process_cloud(cloud, task)
+    for k in ("score", "metric1", "metric2", "metric3", "n_points", "n_subject"):
+        assert streamed[k] == metrics[k], k
+    c2, m2, _ = om.process_frames(frames, task)
+    assert np.array_equal(c2.points, cloud.points) and np.array_equal(c2.colors, cloud.colors)
+    assert np.array_equal(m2, mask)
+    # a replay of the sweep's own frames (the replay optimiser's bank) is that sweep
+    from surfcli.rus.optimizer_replay import score_replayed
+
+    pts = [fp for fp in streamed["frame_points"]]
+    assert len(pts) == len(plan.s) and score_replayed(task, pts) == streamed["score"]
+    # several reductions (buffer smaller than a frame's samples): eager == batch
+    fused = []
+    for eager in (False, True):
+        f = VoxelFusion(0.002, buffer_points=8_000, eager=eager)
+        for p, c in pts:
+            f.add(p, c)
+        fused.append(f.result())
+    assert np.array_equal(fused[0].points, fused[1].points)
+    assert np.array_equal(fused[0].colors, fused[1].colors)
+    assert np.array_equal(fused[0].attributes["count"], fused[1].attributes["count"])
+
+
+# -- the replay optimiser -------------------------------------------------------------------
+
+def _replay_run(replay: bool, seed: int = 0):
+    """ReplayOpt on a known landscape: a sweep's quality is -(mean height - 0.30)^2 over its
+    path positions plus noise; a replayed composite is scored from the heights its frames
+    were recorded at (each fake frame's one point carries its height), without noise."""
+    from surfcli.rus.optimizer_replay import ReplayConfig, ReplayOpt, lattice_init
+
+    lo, hi = 0.18, 0.36
+    w = hi - lo
+    s = np.linspace(0, 1, 9)
+    opt = ReplayOpt([lo, -w / 2, -w / 2, -w / 2, -w / 2], [hi, w / 2, w / 2, w / 2, w / 2],
+                    ReplayConfig(replay=replay), seed=seed, init_x=lattice_init(lo, hi, 4))
+    opt.plan = lambda x: np.clip(eq6_heights(x, s), lo, hi)
+    quality = lambda h: -(np.mean(h) - 0.30) ** 2  # noqa: E731
+    opt.evaluate = lambda jobs: [quality([f[0][0, 2] for f in frames]) for frames in jobs]
+    rng = np.random.default_rng(seed)
+    while not opt.done:
+        X = opt.ask()
+        y = []
+        for x in X:
+            h = opt.plan(x)
+            y.append(quality(h) + 1e-5 * rng.standard_normal())
+            opt.add_frames(x, [(np.array([[0.0, 0.0, v]]), None) for v in h])
+        opt.tell(X, np.array(y))
+    return opt
+
+
+def test_replay_optimiser_uses_replayed_frames_within_its_budget():
+    """The replay optimiser spends exactly its 10 sweeps, starts with the constant lattice
+    (the prior), evaluates candidates on the bank's frames (every replayed frame's height
+    is the nearest recorded one), and its kept trajectory is nearer the known optimum than
+    the lattice's best constant (0.2925 m, 0.0075 m off); it is deterministic per seed."""
+    opt = _replay_run(True)
+    assert opt.n_told == 10 and len(opt.bank.entries) == 10 * 9
+    assert [x[0] for x in opt.X[:4]] == pytest.approx([0.2025, 0.2475, 0.2925, 0.3375])
+    assert opt.virtual and {v["fidelity"] for v in opt.virtual} == {"low", "full"}
+    # a replayed frame is at most half the lattice spacing (2.25 cm) from the candidate
+    first = [v for v in opt.virtual if v["search"] == 1]  # after the lattice
+    assert max(v["height_error_m"] for v in first) <= 0.0225 + 1e-9
+    best = opt.X[opt.recommend()]
+    h = opt.plan(best)
+    assert abs(np.mean(h) - 0.30) < 0.0075
+    again = _replay_run(True)
+    assert np.array_equal(np.array(again.X), np.array(opt.X))
+    # the ablation switch: no replayed evaluation at all
+    off = _replay_run(False)
+    assert off.n_told == 10 and not off.virtual

@@ -37,9 +37,10 @@ from surfcli.rus.gain import GainConfig
 from surfcli.rus.localize import LocalizeConfig
 from surfcli.rus.optimizer_bo import BayesOpt, BOConfig, ConstantGrid
 from surfcli.rus.sweep_segments import plan_task_sweep
+from surfcli.rus.optimizer_replay import ReplayConfig, ReplayOpt, lattice_init
 from surfcli.rus.sweep_trajectory import PAPER_HEIGHT_RANGE_M, SweepPlan, plan_sweep
 
-OPTIMIZERS = ("cem", "bo", "constant")
+OPTIMIZERS = ("cem", "bo", "constant", "replay")
 NOT_RUN = ("unreachable", "refused")
 """Statuses of agents that were never swept: unreachable on the robot model, refused by the
 hardware rig's safety envelope."""
@@ -51,8 +52,10 @@ class OptimizeConfig:
     """Configuration of ``surfcli optimize`` (written to ``config/optimize.json``)."""
 
     optimizer: str = "cem"
-    """``cem`` (the paper's, §III-G), ``bo`` (Bayesian optimisation, fewer sweeps) or
-    ``constant`` (constant heights on a grid: Table I and the baselines)."""
+    """``cem`` (the paper's, §III-G), ``bo`` (Bayesian optimisation, fewer sweeps),
+    ``constant`` (constant heights on a grid: Table I and the baselines) or ``replay`` (10
+    sweeps: a constant-height lattice, then candidates evaluated on its replayed frames,
+    ``rus.optimizer_replay``)."""
     seed: int = 0
     """Seed of the optimiser's draws and of every agent's sensor noise."""
     cem: CEMConfig = field(default_factory=CEMConfig)
@@ -62,6 +65,8 @@ class OptimizeConfig:
     gain: GainConfig = field(default_factory=GainConfig)
     """The re-sweeps after the loop that measure the gain over the best constant height and
     its interval (``rus.gain``; simulated rig only)."""
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    """Replay-optimiser settings (``optimizer = replay``)."""
     constant_heights_m: tuple[float, ...] | None = None
     """``constant``: heights to sweep; default every 1 cm over the range."""
     height_range_m: tuple[float, float] | None = None
@@ -206,30 +211,95 @@ def in_hull_xy(xy: np.ndarray, hull: np.ndarray, margin_m: float) -> np.ndarray:
     ok = np.linalg.norm(e, axis=1) > 1e-12
     hull, e = hull[ok], e[ok]
     nrm = np.stack([e[:, 1], -e[:, 0]], 1) / np.linalg.norm(e, axis=1, keepdims=True)  # outward
-    d = np.einsum("nkj,kj->nk", xy[idx, None, :] - hull[None], nrm)
-    inside[idx] = np.all(d <= margin_m, axis=1)
+    # one edge at a time on 1-D arrays: no (n, k, 2) temporary; the same products and sum,
+    # (x - hx) nx + (y - hy) ny, as the einsum over the pair, bit for bit
+    x, y = xy[idx, 0], xy[idx, 1]
+    keep = np.ones(len(idx), bool)
+    for k in range(len(hull)):
+        d = (x - hull[k, 0]) * nrm[k, 0]
+        d += (y - hull[k, 1]) * nrm[k, 1]
+        keep &= d <= margin_m
+    inside[idx] = keep
     return inside
 
 
+class SweepStream:
+    """One sweep processed as its frames are delivered: ``add(frame)`` while the arm moves
+    on to the next pose, ``finish()`` after the last.
+
+    Per frame, on delivery: back-projection into the base frame (the sensor's working depth
+    range, ``task.pixel_stride``) and the voxel fusion's per-sample work (``VoxelFusion``
+    with ``eager``: coordinates, voxel indices, the index grid grown to cover the frame).
+    After the last frame: the fusion's reduction, the crop to the initial hull, the subject
+    cluster (RUS §III-E: ``subject_mask``, a global region growing over the composite) and
+    Eq. 5 (``score_cloud``). The reduction runs on the same samples in the same order as
+    ``registration.composite.compose_frames``, so the composite, and every score, is the
+    one the batch path gives (tests/test_optimize.py checks both, number for number).
+
+    ``keep_points``: also keep each frame's back-projected (points, colours) in
+    ``frame_points`` (the replay optimiser's frame bank, ``rus.optimizer_replay``)."""
+
+    def __init__(self, task: SweepTask, keep_points: bool = False):
+        from surfcli.registration.composite import CompositeConfig, VoxelFusion, _Rays
+        from surfcli.rig.sim.sensors import get_sensor
+
+        self.task = task
+        over = {}
+        if task.sensor_off:  # the ablation study's switches (rig.sim.sensors.ABLATIONS)
+            from surfcli.rig.sim.sensors import ablation_overrides
+
+            over = ablation_overrides(task.sensor_off)
+        # depths outside its working range are not measurements
+        sensor = get_sensor(task.sensor, **over)
+        self.config = CompositeConfig(voxel_size_m=task.voxel_size_m,
+                                      pixel_stride=task.pixel_stride,
+                                      min_depth_m=sensor.min_range,
+                                      max_depth_m=sensor.max_range, cluster=False).check()
+        self.fusion = VoxelFusion(task.voxel_size_m, eager=True)
+        self._rays = _Rays()
+        self.frames = 0
+        self.frame_points: list[tuple[np.ndarray, np.ndarray]] | None = \
+            [] if keep_points else None
+
+    def add(self, frame) -> None:
+        """Back-project and fuse one frame (in the pose the rig reports)."""
+        from surfcli.registration.composite import frame_points
+        from surfcli.runs.frame import frame_pose
+
+        pts, col = frame_points(frame.depth_m, frame.color, frame.K,
+                                frame_pose(frame, self.config.pose), self.config.pixel_stride,
+                                self.config.min_depth_m, self.config.max_depth_m, self._rays)
+        self.add_points(pts, col)
+
+    def add_points(self, pts: np.ndarray, col: np.ndarray | None) -> None:
+        """Fuse one frame's back-projected samples (a replayed frame of the bank)."""
+        self.fusion.add(pts, col)
+        self.frames += 1
+        if self.frame_points is not None:
+            self.frame_points.append((pts, col))
+
+    def finish(self) -> tuple[Any, np.ndarray, dict[str, Any]]:
+        """(composite Cloud, subject mask, metrics) of the frames added (``process_frames``)."""
+        return process_cloud(self.fusion.result(), self.task)
+
+
 def process_frames(frames, task: SweepTask) -> tuple[Any, np.ndarray, dict[str, Any]]:
-    """Composite → subject cluster → Eq. 5 of already captured ``frames``.
+    """Composite → subject cluster → Eq. 5 of already captured ``frames`` (the batch path:
+    a ``SweepStream`` fed every frame, then finished).
 
     Returns (composite Cloud, subject mask, metrics dict). Raises NoAnswerError when no frame
     holds depth (an empty sweep) or localize finds no subject."""
-    from surfcli.registration.composite import CompositeConfig, compose_frames
-    from surfcli.rig.sim.sensors import get_sensor
+    stream = SweepStream(task)
+    for f in frames:
+        stream.add(f)
+    return stream.finish()
+
+
+def process_cloud(cloud, task: SweepTask) -> tuple[Any, np.ndarray, dict[str, Any]]:
+    """Subject cluster → Eq. 5 of a sweep's composite ``cloud`` (``process_frames``)."""
     from surfcli.rus.evaluation_score import score_cloud
     from surfcli.rus.subject_cluster import subject_mask
 
-    over = {}
-    if task.sensor_off:
-        from surfcli.rig.sim.sensors import ablation_overrides
-
-        over = ablation_overrides(task.sensor_off)
-    sensor = get_sensor(task.sensor, **over)  # depths outside its working range: no data
-    cloud, _ = compose_frames(frames, CompositeConfig(
-        voxel_size_m=task.voxel_size_m, pixel_stride=task.pixel_stride,
-        min_depth_m=sensor.min_range, max_depth_m=sensor.max_range, cluster=False))
     if len(cloud) < 100:
         raise NoAnswerError(f"empty sweep: {len(cloud)} points in the composite (every frame "
                             "closer than the sensor's minimum range or out of its view)")
@@ -252,14 +322,38 @@ def process_frames(frames, task: SweepTask) -> tuple[Any, np.ndarray, dict[str, 
                          "n_subject": int(mask.sum())}
 
 
-def score_frames(frames, task: SweepTask, seed: int) -> dict[str, Any]:
+def score_frames(frames, task: SweepTask, seed: int, keep_frames: bool = False
+                 ) -> dict[str, Any]:
     """Composite, cluster and score captured ``frames`` (poses in the scene frame, as the
     simulated rig gives them); never raises for a failed sweep (status says why). Sets
-    ``process_s``."""
+    ``process_s`` (and ``frame_points`` with ``keep_frames``, as ``evaluate_agent``)."""
     t1 = time.perf_counter()
+    stream = SweepStream(task, keep_points=keep_frames)
+    try:
+        for f in frames:
+            stream.add(f)
+    except InputError as exc:  # a frame beyond the fusion's range
+        return _failed(exc) | {"process_s": time.perf_counter() - t1}
+    out = finish_stream(stream, task, seed)
+    out["process_s"] = time.perf_counter() - t1
+    if keep_frames:
+        out["frame_points"] = stream.frame_points
+    return out
+
+
+def _failed(exc: Exception) -> dict[str, Any]:
+    return {"status": "empty" if "empty sweep" in str(exc) else "no_subject",
+            "message": str(exc)}
+
+
+def finish_stream(stream: SweepStream, task: SweepTask, seed: int) -> dict[str, Any]:
+    """The row of a sweep whose frames are all in ``stream``: its metrics and (at most
+    ``task.keep_points``) subject points, or a failed status; ``finish_s``: the seconds this
+    took after the last frame."""
+    t0 = time.perf_counter()
     out: dict[str, Any] = {"status": "ok"}
     try:
-        cloud, mask, metrics = process_frames(frames, task)
+        cloud, mask, metrics = stream.finish()
         out.update(metrics)
         sub = cloud.points[mask]
         col = cloud.colors[mask] if cloud.colors is not None else None
@@ -269,28 +363,40 @@ def score_frames(frames, task: SweepTask, seed: int) -> dict[str, Any]:
         out["subject_points"] = sub.astype(np.float32)
         out["subject_colors"] = col
     except (NoAnswerError, InputError) as exc:  # InputError: a degenerate cloud for Eq. 3
-        out.update(status="empty" if "empty sweep" in str(exc) else "no_subject",
-                   message=str(exc))
-    out["process_s"] = time.perf_counter() - t1
+        out.update(_failed(exc))
+    out["finish_s"] = time.perf_counter() - t0
     return out
 
 
-def evaluate_agent(task: SweepTask, coeffs: np.ndarray, seed: int) -> dict[str, Any]:
-    """Run and score one sweep; never raises for a failed sweep (status says why)."""
+def evaluate_agent(task: SweepTask, coeffs: np.ndarray, seed: int,
+                   keep_frames: bool = False) -> dict[str, Any]:
+    """Run and score one sweep, each frame processed as it is delivered (``SweepStream``);
+    never raises for a failed sweep (status says why). ``capture_s``: the rig's time,
+    ``process_s``: the processing's (per frame and after the last), ``finish_s``: after the
+    last frame only. ``keep_frames``: the row's ``frame_points`` holds every frame's
+    back-projected samples (the replay optimiser's bank)."""
     t0 = time.perf_counter()
     plan = plan_task_sweep(coeffs, task, task.height_range_m)
+    cap_s = proc_s = 0.0
     try:
+        stream = SweepStream(task, keep_points=keep_frames)
         rig = _rig(task, seed)
-        frames = []
         for i, pose in enumerate(plan.scene_T_cam):
+            t = time.perf_counter()
             rig.move_camera(pose)
-            frames.append(rig.capture(index=i, timestamp=0.0))
+            frame = rig.capture(index=i, timestamp=0.0)
+            t1 = time.perf_counter()
+            cap_s += t1 - t
+            stream.add(frame)  # while the arm would move on to the next pose
+            proc_s += time.perf_counter() - t1
     except (NoAnswerError, InputError) as exc:
-        return {"status": "empty" if "empty sweep" in str(exc) else "no_subject",
-                "message": str(exc), "capture_s": time.perf_counter() - t0, "process_s": 0.0}
-    t1 = time.perf_counter()
-    out = score_frames(frames, task, seed)
-    out["capture_s"] = t1 - t0
+        return _failed(exc) | {"capture_s": time.perf_counter() - t0 - proc_s,
+                               "process_s": proc_s}
+    out = finish_stream(stream, task, seed)
+    out["capture_s"] = cap_s
+    out["process_s"] = proc_s + out["finish_s"]
+    if keep_frames:
+        out["frame_points"] = stream.frame_points
     return out
 
 
@@ -315,6 +421,12 @@ def _worker_init() -> None:
 
 def _evaluate_star(args):
     return evaluate_agent(*args)
+
+
+def _replayed_star(args):
+    from surfcli.rus.optimizer_replay import score_replayed
+
+    return score_replayed(*args)
 
 
 # -- the loop -----------------------------------------------------------------------------
@@ -353,6 +465,9 @@ class OptimizeResult:
     ``gp_mean`` (noise-aware BO: the highest GP posterior mean among the scored sweeps)."""
     model_score: float | None = None
     """``gp_mean``: the GP's posterior mean score of ``best`` (less lucky than its sweep's)."""
+    replayed: list[dict[str, Any]] | None = None
+    """``replay``: every replayed (not swept) evaluation: search, epoch, fidelity, coeffs,
+    score and the largest height error of its replayed frames."""
 
     def repeats(self, row: dict[str, Any]) -> list[float]:
         """Scores of every scored sweep with the same coefficients as ``row``."""
@@ -392,7 +507,13 @@ class OptimizeResult:
                          "height_max_m": b["h_max"], "selected_by": self.selected_by,
                          "model_score": self.model_score, "sweeps_of_it": len(self.repeats(b)),
                          "mean_score_of_its_sweeps": float(np.mean(self.repeats(b)))},
-                "per_round": self.round_stats()}
+                "per_round": self.round_stats()} | ({} if self.replayed is None else {
+                    "replayed": {"evaluations": len(self.replayed),
+                                 "low_fidelity": sum(v["fidelity"] == "low"
+                                                     for v in self.replayed),
+                                 "max_height_error_m": max((v["height_error_m"] or 0.0
+                                                            for v in self.replayed),
+                                                           default=None)}})
 
 
 class Reacher:
@@ -462,6 +583,11 @@ def make_optimizer(config: OptimizeConfig, lo: float, hi: float):
         init = [np.array([lo + (k + 0.5) / n0 * w, 0, 0, 0, 0]) for k in range(n0)]
         return BayesOpt([lo, -w / 2, -w / 2, -w / 2, -w / 2], [hi, w / 2, w / 2, w / 2, w / 2],
                         config.bo, seed=config.seed, init_x=init)
+    if config.optimizer == "replay":
+        w = hi - lo
+        return ReplayOpt([lo, -w / 2, -w / 2, -w / 2, -w / 2], [hi, w / 2, w / 2, w / 2, w / 2],
+                         config.replay, seed=config.seed,
+                         init_x=lattice_init(lo, hi, config.replay.n_init))
     hs = config.constant_heights_m or tuple(np.round(np.arange(lo, hi + 1e-9, 0.01), 4))
     return ConstantGrid(hs)
 
@@ -506,6 +632,15 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     best_row, best_plan = None, None
     pool = (ProcessPoolExecutor(config.workers, initializer=_worker_init)
             if config.workers > 1 and runner is None else None)
+    keep = bool(getattr(opt, "wants_frames", False))
+    if keep:  # the replay optimiser: candidates' heights, and replayed composites scored
+        opt.plan = lambda x: plan_sweep(x, task.start_xy, task.end_xy, task.z_ref_m,
+                                        task.step_m, (lo, hi)).heights_m
+        jobs_of = lambda frames: [(task, f) for f in frames]  # noqa: E731
+        opt.evaluate = lambda frames: list(pool.map(_replayed_star, jobs_of(frames)) if pool
+                                           else map(_replayed_star, jobs_of(frames)))
+        if runner is not None and hasattr(runner, "keep_frames"):
+            runner.keep_frames = True
     try:
         rnd = 0
         while not opt.done:
@@ -516,7 +651,8 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
             reach = [reacher.check(p.scene_T_cam) for p in plans]
             seeds = [int(np.random.SeedSequence([config.seed, rnd, k]).generate_state(1)[0])
                      for k in range(len(X))]
-            jobs = [(task, X[k], seeds[k]) for k in range(len(X)) if reach[k][0]]
+            jobs = [(task, X[k], seeds[k]) + ((True,) if keep else ())
+                    for k in range(len(X)) if reach[k][0]]
             if runner is not None:  # one at a time, as each row is reached (one arm)
                 results = (runner(rnd, k, X[k], seeds[k], plans[k]) for k in range(len(X))
                            if reach[k][0])
@@ -541,6 +677,8 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
                 else:
                     res = next(results)
                     pts, cols = res.pop("subject_points", None), res.pop("subject_colors", None)
+                    if keep:
+                        opt.add_frames(x, res.pop("frame_points", None))
                     robot_s = res.pop("robot_s", None)
                     row.update(res)
                     row["robot_s"] = robot_seconds(plan, config) if robot_s is None else robot_s
@@ -578,7 +716,8 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
         if pool:
             pool.shutdown(cancel_futures=True)
     selected_by, model_score = "max_score", None
-    if hasattr(opt, "recommend") and getattr(opt.config, "noise_aware", False):
+    if hasattr(opt, "recommend") and (getattr(opt.config, "noise_aware", False)
+                                      or isinstance(opt, ReplayOpt)):
         # BO: the trajectory with the highest GP posterior mean, not the luckiest sweep
         k = opt.recommend()
         if k >= 0:
@@ -587,7 +726,7 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     return OptimizeResult(rows=rows, best=best_row, best_plan=best_plan, rounds=rnd,
                           converged_at=getattr(opt, "converged_at", None), clouds=clouds,
                           height_range_m=(lo, hi), config=config, selected_by=selected_by,
-                          model_score=model_score)
+                          model_score=model_score, replayed=getattr(opt, "virtual", None))
 
 
 # -- the hardware rig ------------------------------------------------------------------
@@ -635,6 +774,7 @@ class HardwareSweeps:
         self.rig, self.run, self.task = rig, run, task
         self.depth_scale, self.capture_config = depth_scale, capture_config
         self.on_frame = on_frame
+        self.keep_frames = False  # the replay optimiser's bank (``optimize_sweep`` sets it)
         self.captures: list[Any] = []  # CaptureResult of every recorded sweep
 
     def base_poses(self, plan: SweepPlan) -> np.ndarray:
@@ -676,7 +816,7 @@ class HardwareSweeps:
         scene_T_base = inv(self.rig.base_T_scene)
         for f in frames:  # process in the scene frame, as the simulated sweeps are
             f.base_T_cam = scene_T_base @ f.base_T_cam
-        out = score_frames(frames, self.task, seed)
+        out = score_frames(frames, self.task, seed, keep_frames=self.keep_frames)
         out.update(capture_s=t1 - t0, robot_s=res.seconds_robot, capture=name)
         return out
 
@@ -726,7 +866,9 @@ def plan_first_round(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
         out.append(row)
     n_ok = sum(r["status"] == "ok" for r in out)
     rounds = config.cem.n_epochs if config.optimizer == "cem" else (
-        math.ceil(config.bo.budget / max(1, len(X))) if config.optimizer == "bo" else 1)
+        math.ceil(config.bo.budget / max(1, len(X))) if config.optimizer == "bo" else
+        1 + math.ceil((config.replay.budget - len(X)) / config.replay.batch)
+        if config.optimizer == "replay" else 1)
     first_min = sum(r["robot_s"] for r in out) / 60.0
     return {"dry_run": True, "sent": 0, "optimizer": config.optimizer, "seed": config.seed,
             "round": 0, "sweeps": len(out), "permitted": n_ok,

@@ -405,7 +405,7 @@ def test_streamed_sweep_equals_the_batch_composite_path(tmp_path):
     assert np.array_equal(c2.points, cloud.points) and np.array_equal(c2.colors, cloud.colors)
     assert np.array_equal(m2, mask)
     # a replay of the sweep's own frames (the replay optimiser's bank) is that sweep
-    from surfcli.rus.optimizer_replay import score_replayed
+    from surfcli.rus.optimize import score_replayed
 
     pts = [fp for fp in streamed["frame_points"]]
     assert len(pts) == len(plan.s) and score_replayed(task, pts) == streamed["score"]

@@ -295,33 +295,3 @@ def honest_gain(rows: list[dict[str, Any]], chosen_coeffs: np.ndarray, chosen_me
     rep.reason = "interval above zero" if g.lo > 0 else (
         "interval below zero" if g.hi < 0 else "interval includes zero")
     return rep
-
-
-def simulated_sweep(task, config) -> tuple[Sweep, Callable[[], None]]:
-    """``(sweep, close)``: the re-sweeps run as the optimiser's own agents
-    (``rus.optimize.evaluate_agent`` on ``task``, in a process pool of ``config.workers``),
-    each result with its ``robot_s`` and without its points."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    from surfcli.rus import optimize as om
-    from surfcli.rus.sweep_trajectory import plan_sweep
-
-    pool = (ProcessPoolExecutor(config.workers, initializer=om._worker_init)
-            if config.workers > 1 else None)
-
-    def sweep(coeffs_list, seeds):
-        jobs = [(task, np.asarray(c, float), int(s)) for c, s in zip(coeffs_list, seeds)]
-        res = list(pool.map(om._evaluate_star, jobs) if pool else map(om._evaluate_star, jobs))
-        for (_, c, _), r in zip(jobs, res):
-            r.pop("subject_points", None)
-            r.pop("subject_colors", None)
-            plan = plan_sweep(c, task.start_xy, task.end_xy, task.z_ref_m, task.step_m,
-                              task.height_range_m)
-            r.setdefault("robot_s", om.robot_seconds(plan, config))
-        return res
-
-    def close():
-        if pool:
-            pool.shutdown(cancel_futures=True)
-
-    return sweep, close

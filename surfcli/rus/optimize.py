@@ -33,7 +33,7 @@ import numpy as np
 
 from surfcli.errors import InputError, NoAnswerError, SafetyError, UnreachableError
 from surfcli.rus.cem import CEM, CEMConfig
-from surfcli.rus.gain import GainConfig
+from surfcli.rus.gain import GainConfig, Sweep
 from surfcli.rus.localize import LocalizeConfig
 from surfcli.rus.optimizer_bo import BayesOpt, BOConfig, ConstantGrid
 from surfcli.rus.sweep_segments import plan_task_sweep
@@ -424,9 +424,47 @@ def _evaluate_star(args):
 
 
 def _replayed_star(args):
-    from surfcli.rus.optimizer_replay import score_replayed
-
     return score_replayed(*args)
+
+
+def score_replayed(task, frames) -> float:
+    """Eq. 5 of a replayed composite (``frames``: per path position (points, colours));
+    nan when it shows no subject."""
+    from surfcli.errors import InputError, NoAnswerError
+
+    stream = SweepStream(task)
+    try:
+        for p, c in frames:
+            stream.add_points(p, c)
+        return float(stream.finish()[2]["score"])
+    except (NoAnswerError, InputError):
+        return float("nan")
+
+
+def simulated_sweep(task, config) -> tuple[Sweep, Callable[[], None]]:
+    """``(sweep, close)``: the re-sweeps run as the optimiser's own agents
+    (``rus.optimize.evaluate_agent`` on ``task``, in a process pool of ``config.workers``),
+    each result with its ``robot_s`` and without its points."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = (ProcessPoolExecutor(config.workers, initializer=_worker_init)
+            if config.workers > 1 else None)
+
+    def sweep(coeffs_list, seeds):
+        jobs = [(task, np.asarray(c, float), int(s)) for c, s in zip(coeffs_list, seeds)]
+        res = list(pool.map(_evaluate_star, jobs) if pool else map(_evaluate_star, jobs))
+        for (_, c, _), r in zip(jobs, res):
+            r.pop("subject_points", None)
+            r.pop("subject_colors", None)
+            r.setdefault("robot_s", robot_seconds(plan_task_sweep(c, task,
+                                                                  task.height_range_m), config))
+        return res
+
+    def close():
+        if pool:
+            pool.shutdown(cancel_futures=True)
+
+    return sweep, close
 
 
 # -- the loop -----------------------------------------------------------------------------

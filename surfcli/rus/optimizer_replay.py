@@ -255,18 +255,3 @@ def lattice_init(lo: float, hi: float, n: int) -> list[np.ndarray]:
     """``n`` constant heights at the centres of ``n`` equal parts of [lo, hi] (the prior)."""
     w = hi - lo
     return [np.array([lo + (k + 0.5) / n * w, 0, 0, 0, 0]) for k in range(n)]
-
-
-def score_replayed(task, frames) -> float:
-    """Eq. 5 of a replayed composite (``frames``: per path position (points, colours));
-    nan when it shows no subject."""
-    from surfcli.errors import InputError, NoAnswerError
-    from surfcli.rus.optimize import SweepStream
-
-    stream = SweepStream(task)
-    try:
-        for p, c in frames:
-            stream.add_points(p, c)
-        return float(stream.finish()[2]["score"])
-    except (NoAnswerError, InputError):
-        return float("nan")

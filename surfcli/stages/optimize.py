@@ -376,7 +376,8 @@ def gain_check(rig_name: str, task, cfg, reacher, result):
     and on the hardware rig every re-sweep is robot time) and, for CEM, the convergence check
     (last round's mean against the first's). Returns (GainReport, dict or None)."""
     from surfcli import console
-    from surfcli.rus.gain import GainReport, convergence_check, honest_gain, simulated_sweep
+    from surfcli.rus.gain import GainReport, convergence_check, honest_gain
+    from surfcli.rus.optimize import simulated_sweep
     from surfcli.rus.sweep_trajectory import plan_sweep
 
     conv = (convergence_check(result.rows, cfg.gain.level) if cfg.optimizer == "cem"

@@ -78,6 +78,10 @@ REPEATS = {
         "measure runs/wound (and this one measures it first)",
     "surfcli measure --compare runs/visit1 runs/visit2":
         "measure runs/wound (and this one measures two visits first)",
+    "surfcli register runs/a --capture views --method align":
+        "register's capture path: register runs/a --capture sweep (align: test_registration)",
+    "surfcli batch rows.csv --out runs/b --scheduler tcp://head:8786 --json":
+        "batch rows.csv --resume (this one waits 15 s for a scheduler that is not there)",
     "surfcli plan-placement runs/a --scene scenes/adult":
         "plan-placement runs/a (and this one builds and localizes the adult leg first)",
 }

@@ -21,17 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # pragma: no cover - exercised through HAVE_NUMBA
-    from numba import njit
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    HAVE_NUMBA = False
-
-    def njit(*args, **kwargs):  # type: ignore[no-redef]
-        def wrap(fn):
-            return fn
-        return wrap if not args or not callable(args[0]) else args[0]
+from surfcli.geometry.jit import HAVE_NUMBA, njit  # noqa: F401  (re-exported)
 
 
 _JIT = dict(cache=True, nogil=True)

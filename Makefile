@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 SURFCLI := $(VENV)/bin/surfcli
 DEMO_RUN ?= runs/demo
 
-.PHONY: setup demo test examples fuzz bench sample-data table1 table2 study-sweeps study-nbv clean
+.PHONY: setup demo test test-all examples fuzz bench sample-data table1 table2 study-sweeps study-nbv clean
 
 $(VENV)/.installed: pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
@@ -18,6 +18,11 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest tests
+
+# The CI suite plus what it leaves out for time: the killed-and-resumed scans and every
+# --help example (make examples).
+test-all: setup
+	SURFCLI_TESTS=all SURFCLI_EXAMPLES=all $(PY) -m pytest tests
 
 # Every --help example run, the expensive ones (CEM, the scans, NBV, the sweeps study) too;
 # CI runs the rest (tests/test_help_examples.py).

@@ -14,8 +14,9 @@ cannot exist on a test machine), which must fail with their one-line error and e
 The examples that take minutes on two cores (the paper's 70-sweep CEM, the full and the quick
 scan, NBV, the sweeps study of 30 rows, the hardware moves of a whole optimisation) are marked
 ``EXPENSIVE``, and a few that repeat a path another example of the same command runs are
-marked ``REPEATS``; both run only with ``SURFCLI_EXAMPLES=all`` (``make examples``). CI runs
-the rest; a new example is in the CI tier unless it is listed.
+marked ``REPEATS``, and those that cost seconds and whose path another test file covers are
+marked ``SECONDS``; all three run only with ``SURFCLI_EXAMPLES=all`` (``make examples``). CI
+runs the rest; a new example is in the CI tier unless it is listed.
 """
 
 from __future__ import annotations
@@ -84,6 +85,24 @@ REPEATS = {
         "batch rows.csv --resume (this one waits 15 s for a scheduler that is not there)",
     "surfcli plan-placement runs/a --scene scenes/adult":
         "plan-placement runs/a (and this one builds and localizes the adult leg first)",
+}
+
+# Examples that cost seconds each and whose command and path another test file covers in CI:
+# run by `make examples`, so that CI's suite stays under its ten minutes.
+SECONDS = {
+    "surfcli usplan runs/b --rig hardware --rig-file rig.json": "tests/test_hardware_robot.py",
+    "surfcli capture runs/b --rig hardware --rig-file rig.json --sweep -0.2,0 0.2,0 --height "
+    "0.35 --execute": "tests/test_safety.py, test_hardware_robot.py",
+    "surfcli eval runs/pu --scene scenes/pu --icp": "tests/test_eval.py",
+    "surfcli sim phantom wound-pressure --out scenes/pu": "tests/test_phantoms.py",
+    "surfcli score runs/a --input \"$(surfcli register runs/a --capture sweep)\"":
+        "tests/test_score.py, test_stages.py",
+    "surfcli usplan runs/a --side left": "tests/test_usplan.py",
+    "surfcli optimize runs/b --rig hardware --rig-file rig.json": "tests/test_hardware_jobs.py",
+    "surfcli eval runs/a --scene scenes/wound --input cloud.ply --icp --json | jq .fscore":
+        "tests/test_eval.py",
+    "surfcli plan-placement runs/a --robot ur5e --json | jq .instruction":
+        "tests/test_placement.py",
 }
 
 # (exit code, words the one-line error must contain)
@@ -335,6 +354,9 @@ def _tier(ex: str) -> list:
         return [pytest.mark.skip(reason=f"expensive ({EXPENSIVE[ex]}): SURFCLI_EXAMPLES=all")]
     if ex in REPEATS:
         return [pytest.mark.skip(reason=f"CI runs {REPEATS[ex]}: SURFCLI_EXAMPLES=all")]
+    if ex in SECONDS:
+        return [pytest.mark.skip(reason=f"seconds; CI covers it in {SECONDS[ex]}: "
+                                        "SURFCLI_EXAMPLES=all")]
     return []
 
 

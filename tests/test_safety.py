@@ -326,7 +326,9 @@ def test_controller_that_keeps_playing_is_stopped_at_the_deadline(tmp_path, moti
         with pytest.raises(MotionFault, match="did not end within its planned duration "
                                               r"plus 0.5 s \(2.1 s\)") as e:
             arm.run_program(prog, expect_tcp=T0)
-        assert 2.0 < time.monotonic() - t < 3.0
+        # not before the deadline; how soon after it is the stop bound below (a wall-clock
+        # upper bound here would time the machine's load, not the deadline)
+        assert time.monotonic() - t > 2.0
     finally:
         arm.close()
     rec = e.value.record

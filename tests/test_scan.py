@@ -195,7 +195,11 @@ def _wait_for_step(root: Path, step: str, proc, timeout: float = 300) -> None:
     raise AssertionError(f"step {step} never started")
 
 
+# Three quick scans each (killed, resumed, uninterrupted): 50-110 s on two cores, so they run
+# with `make test-all` (SURFCLI_TESTS=all); CI keeps the engine's resume tests above.
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("SURFCLI_TESTS") != "all",
+                    reason="three quick scans: SURFCLI_TESTS=all (make test-all)")
 @pytest.mark.parametrize("sig, step, delay", [(signal.SIGTERM, "optimize", 4.0),
                                               (signal.SIGINT, "sweep", 0.3)])
 def test_killed_scan_resumes_to_the_same_results(tmp_path_factory, sig, step, delay):

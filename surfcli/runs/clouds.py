@@ -227,6 +227,9 @@ def read_cloud(path: str | Path, min_points: int = 1, units: str = "m") -> Cloud
         raise
     except (ValueError, RuntimeError) as exc:
         raise InputError(f"{path}: cannot read cloud ({exc})") from None
+    except MemoryError as exc:  # a header that declares more points than the file holds
+        raise InputError(f"{path}: the cloud does not fit in memory ({exc}); its header may "
+                         "declare more points than the file holds") from None
     return check_cloud(cloud, str(path), min_points, units)
 
 

@@ -172,14 +172,12 @@ def world(tmp_path_factory):
             "--name", "views")
         shutil.copytree("runs/a", "runs/demo")
         # eval's "cloud.ply": the venous wound's surface sampled, noisy and slightly moved
-        from surfcli.geometry.sampling import sample_mesh_uniform
         from surfcli.rig.sim.scene import load_scene
         from surfcli.runs.clouds import Cloud, write_cloud
 
         scene = load_scene(Path("scenes/wound"))
         rng = np.random.default_rng(0)
-        pts = np.concatenate([sample_mesh_uniform(m.vertices, m.triangles, 60_000, seed=0)[0]
-                              for m in scene.meshes if m.role in ("subject", "wound")])
+        pts = _surface(scene, np.eye(4), seed=0, n=60_000)[0]
         pts = pts + rng.normal(0, 1e-4, pts.shape) + (0.001, -0.0005, 0.0)
         write_cloud(Path("cloud.ply"), Cloud(pts))
         # recordings to import (three frames of the cluttered scene, as in test_import)
@@ -212,12 +210,10 @@ def world(tmp_path_factory):
     return w
 
 
-def _wound_run(run: Path, scene, T, seed: int, n: int = 400_000) -> None:
-    """A run whose ``nbv/final.ply`` is ``scene``'s skin and wound sampled with their colours
-    (``n`` points each), moved by ``T``."""
+def _surface(scene, T, seed: int, n: int):
+    """(points, colours): ``scene``'s skin and wound sampled by area (``n`` points each, the
+    colour of each point's triangle's first vertex), moved by ``T``."""
     from surfcli.geometry.sampling import sample_mesh_uniform
-    from surfcli.runs.clouds import Cloud, write_cloud
-    from surfcli.runs.rundir import RunDir
 
     pts, cols = [], []
     for m in scene.meshes:
@@ -225,9 +221,17 @@ def _wound_run(run: Path, scene, T, seed: int, n: int = 400_000) -> None:
             p, tri = sample_mesh_uniform(m.vertices, m.triangles, n, seed=seed)
             pts.append(p @ T[:3, :3].T + T[:3, 3])
             cols.append(np.rint(m.vertex_colors[m.triangles[tri, 0]] * 255).astype(np.uint8))
+    return np.concatenate(pts), np.concatenate(cols)
+
+
+def _wound_run(run: Path, scene, T, seed: int, n: int = 400_000) -> None:
+    """A run whose ``nbv/final.ply`` is ``_surface(scene, T, seed, n)``."""
+    from surfcli.runs.clouds import Cloud, write_cloud
+    from surfcli.runs.rundir import RunDir
+
     RunDir(run).ensure()
     (run / "nbv").mkdir()
-    write_cloud(run / "nbv/final.ply", Cloud(np.concatenate(pts), np.concatenate(cols)))
+    write_cloud(run / "nbv/final.ply", Cloud(*_surface(scene, T, seed, n)))
 
 
 def _measured(w: Path, example: str) -> None:

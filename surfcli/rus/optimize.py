@@ -672,8 +672,9 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
             if config.workers > 1 and runner is None else None)
     keep = bool(getattr(opt, "wants_frames", False))
     if keep:  # the replay optimiser: candidates' heights, and replayed composites scored
-        opt.plan = lambda x: plan_sweep(x, task.start_xy, task.end_xy, task.z_ref_m,
-                                        task.step_m, (lo, hi)).heights_m
+        # the heights of the poses a sweep of x records (segments included), so the frame
+        # bank's positions are the recorded frames'
+        opt.plan = lambda x: plan_task_sweep(x, task, (lo, hi)).heights_m
         jobs_of = lambda frames: [(task, f) for f in frames]  # noqa: E731
         opt.evaluate = lambda frames: list(pool.map(_replayed_star, jobs_of(frames)) if pool
                                            else map(_replayed_star, jobs_of(frames)))

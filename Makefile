@@ -16,13 +16,18 @@ setup: $(VENV)/.installed
 demo: setup
 	bash recipes/demo.sh $(DEMO_RUN)
 
+# The suite runs on every core (pytest-xdist), a test file per worker process, so a file's
+# module fixtures are built once; TEST_WORKERS=0 runs it in this one process.
+TEST_WORKERS ?= auto
+XDIST := -n $(TEST_WORKERS) --dist loadfile
+
 test: setup
-	$(PY) -m pytest tests
+	$(PY) -m pytest $(XDIST) tests
 
 # The CI suite plus what it leaves out for time: the killed-and-resumed scans and every
 # --help example (make examples).
 test-all: setup
-	SURFCLI_TESTS=all SURFCLI_EXAMPLES=all $(PY) -m pytest tests
+	SURFCLI_TESTS=all SURFCLI_EXAMPLES=all $(PY) -m pytest $(XDIST) tests
 
 # Every --help example run, the expensive ones (CEM, the scans, NBV, the sweeps study) too;
 # CI runs the rest (tests/test_help_examples.py).

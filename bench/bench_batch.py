@@ -1,5 +1,5 @@
-"""``surfcli batch``: 8 quick wound scans on a 2-worker LocalCluster against the same rows one
-after another in one process (``--workers 0``), the scheduling overhead of a task (noop rows),
+"""``surfcli batch``: 8 quick wound scans and 8 quick RUS scans on a 2-worker LocalCluster
+against the same rows one after another in one process (``--workers 0``), the scheduling overhead of a task (noop rows),
 and the memory of a worker. Each batch is one run of the command as a user types it (a fresh
 process, imports and the cluster's start included); the load average is recorded because the
 machine is shared. ``BENCH_BATCH_ROWS`` (default 8) sets the number of scan rows."""
@@ -45,31 +45,45 @@ def run() -> list[dict]:
     load = lambda: f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"  # noqa
     out: list[dict] = []
 
-    # 1. n quick wound scans (a phantom, one nbv view, eval), seeds 0..n-1
-    scans = _write(root / "scans.csv", [{"id": f"w{s}", "job": "scan-wound", "seed": s,
-                                          "quick": "true", "max_views": 1} for s in range(n)])
-    l0 = load()
-    serial, s1 = _batch(scans, root / "serial", "--workers", "0")
-    par, s2 = _batch(scans, root / "par", "--workers", "2")
-    ok = s1["ok"] == s2["ok"] == n
-    task_s = [float(r["seconds"]) for r in _rows(root / "serial")]
-    same = [{k: v for k, v in r.items() if k not in ("seconds", "worker", "worker_rss_mb",
-                                                      "attempts")} for r in _rows(root / "par")] \
-        == [{k: v for k, v in r.items() if k not in ("seconds", "worker", "worker_rss_mb",
-                                                      "attempts")} for r in _rows(root / "serial")]
-    out.append({"name": "batch.scan_rows_2_workers_vs_serial", "value": round(par / serial, 3),
-                "unit": "ratio", "target": "<= 0.6",
-                "note": f"{n} scan-wound --quick rows (max_views 1, seeds 0-{n - 1}): 2 workers "
-                        f"{par:.1f} s, one process {serial:.1f} s (a row: median "
-                        f"{sorted(task_s)[len(task_s) // 2]:.1f} s in one process); all rows ok: "
-                        f"{ok}; results equal: {same}; {l0} before, {load()} after"})
-    rss = [float(r["worker_rss_mb"]) for r in _rows(root / "par") if r["worker_rss_mb"]]
-    out.append({"name": "batch.worker_peak_rss", "value": round(max(rss)), "unit": "MB",
-                "target": "-",
-                "note": f"peak resident memory of a worker process over its rows (scan-wound "
-                        f"quick; ru_maxrss), max over the {len(set(r['worker'] for r in _rows(root / 'par')))} "
-                        f"workers; one process running all {n} rows: "
-                        f"{max(float(r['worker_rss_mb']) for r in _rows(root / 'serial')):.0f} MB"})
+    # 1. n quick scans, seeds 0..n-1, one after another in one process and on 2 workers:
+    # the wound scan (a phantom, one nbv view, eval: ~4 s a row, so the cluster's start and
+    # each worker's first row weigh) and the RUS scan (~35 s a row, the quick scan of the
+    # README); BENCH_BATCH_JOBS picks (default both)
+    jobs = os.environ.get("BENCH_BATCH_JOBS", "scan-wound,scan-rus").split(",")
+    for job in jobs:
+        extra = {"max_views": 1} if job == "scan-wound" else {}
+        tag = "wound" if job == "scan-wound" else "rus"
+        scans = _write(root / f"{tag}.csv", [{"id": f"{tag[0]}{s}", "job": job, "seed": s,
+                                              "quick": "true", **extra} for s in range(n)])
+        l0 = load()
+        serial, s1 = _batch(scans, root / f"{tag}-serial", "--workers", "0")
+        par, s2 = _batch(scans, root / f"{tag}-par", "--workers", "2")
+        ok = s1["ok"] == s2["ok"] == n
+        ser_rows, par_rows = _rows(root / f"{tag}-serial"), _rows(root / f"{tag}-par")
+        task_s = sorted(float(r["seconds"]) for r in ser_rows)
+        par_s = sorted(float(r["seconds"]) for r in par_rows)
+        drop = ("seconds", "worker", "worker_rss_mb", "attempts")
+        same = [{k: v for k, v in r.items() if k not in drop} for r in par_rows] == \
+            [{k: v for k, v in r.items() if k not in drop} for r in ser_rows]
+        name = "batch.scan_rows_2_workers_vs_serial" if tag == "wound" else \
+            "batch.rus_scan_rows_2_workers_vs_serial"
+        out.append({"name": name, "value": round(par / serial, 3), "unit": "ratio",
+                    "target": "<= 0.6",
+                    "note": f"{n} {job} --quick rows{' (max_views 1)' if extra else ''}, seeds "
+                            f"0-{n - 1}: 2 workers {par:.1f} s, one process {serial:.1f} s "
+                            f"(the whole command each); a row: median {task_s[n // 2]:.1f} s "
+                            f"in one process, {par_s[n // 2]:.1f} s on a worker (two processes "
+                            f"share the memory bus); all rows ok: {ok}; results equal: {same}; "
+                            f"{l0} before, {load()} after"})
+        if tag == "wound" or len(jobs) == 1:
+            rss = [float(r["worker_rss_mb"]) for r in par_rows if r["worker_rss_mb"]]
+            out.append({"name": "batch.worker_peak_rss", "value": round(max(rss)), "unit": "MB",
+                        "target": "-",
+                        "note": f"peak resident memory of a worker process over its rows "
+                                f"({job} quick; ru_maxrss), max over the "
+                                f"{len(set(r['worker'] for r in par_rows))} workers; one "
+                                f"process running all {n} rows: "
+                                f"{max(float(r['worker_rss_mb']) for r in ser_rows):.0f} MB"})
 
     # 2. scheduling overhead: noop rows, the difference of 200 and 20 rows (so the cluster's
     # start and the imports cancel), per row and per worker slot

@@ -906,7 +906,12 @@ def open_client(opts: BatchOptions):
     # the thread counts before the worker process starts (numpy may load BLAS while the
     # process unpickles its target); Dask sets them in this process too, which computes
     # nothing. SURFCLI_QUIET only in the worker: this process shows the batch's progress.
-    pre = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}),
+    # Dask's default MALLOC_TRIM_THRESHOLD_ (64 KiB) is left out: with it glibc hands every
+    # freed numpy temporary back to the OS and the next one faults its pages in again; a
+    # quick wound scan ran 35 % slower in a worker than in one process (5.6 s vs 4.1 s a
+    # row, bench/bench_batch.py), and as fast without it.
+    pre = {**{k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ",
+                                                 {}).items() if k != "MALLOC_TRIM_THRESHOLD_"},
            **{k: v for k, v in env.items() if k in THREAD_VARS}}
     # a worker's death is a KilledWorker at once; run_batch resubmits it up to --retries
     # times, so "retries" means the same on a local cluster as on any scheduler

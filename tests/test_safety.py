@@ -261,15 +261,26 @@ def test_program_is_watched_to_its_end_along_the_simulated_path(tmp_path, motion
         t = time.monotonic()
         import threading
 
-        seen = []
-        threading.Timer(0.5, lambda: seen.append(arm.state._rx.getActualTCPPose())).start()
-        threading.Timer(0.5, lambda: seen.append(arm.state._rx.getActualTCPSpeed())).start()
+        seen = {}
+
+        def look():  # one timer reads both, in order, and when it really ran
+            seen["t"] = time.monotonic() - t
+            seen["pose"] = arm.state._rx.getActualTCPPose()
+            seen["speed"] = arm.state._rx.getActualTCPSpeed()
+        threading.Timer(0.4, look).start()
         arm.run_program(prog, expect_tcp=T0)
         took = time.monotonic() - t
         assert 1.5 < took < 2.5
-        x = seen[0][0] - T0[0, 3]
-        assert 0.02 < x < 0.05  # 0.5 s in: 0.5 * 0.5 * 0.2^2 + 0.1 * 0.3 = 0.04 m along x
-        assert np.linalg.norm(seen[1][:3]) == pytest.approx(0.1, abs=0.02)
+        # the first move: 0.06 m along x, 0.2 s up to 0.1 m/s at 0.5 m/s^2 (0.01 m), 0.4 s at
+        # 0.1 m/s, 0.2 s down; a timer on a loaded machine runs late, so the expected x is
+        # taken at the time the pose was read (the program starts a little after t)
+        tr = seen["t"]
+        assert 0.4 <= tr < 0.8, tr  # on the first move
+        x = seen["pose"][0] - T0[0, 3]
+        expect = 0.01 + 0.1 * (tr - 0.2) if tr <= 0.6 else 0.06 - 0.25 * (0.8 - tr) ** 2
+        assert expect - 0.02 < x < expect + 0.01, (x, tr)
+        if tr <= 0.55:
+            assert np.linalg.norm(seen["speed"][:3]) == pytest.approx(0.1, abs=0.02)
     finally:
         arm.close()
     progs = motion_peer.programs(wait_s=0.3)

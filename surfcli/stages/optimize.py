@@ -266,11 +266,10 @@ def _check_heights(task, reacher, heights, robot: str) -> None:
     """Exit 3 (unreachable) when a constant sweep at either end of the given height range
     is out of the arm's reach."""
     from surfcli.errors import UnreachableError
-    from surfcli.rus.sweep_trajectory import plan_sweep
+    from surfcli.rus.sweep_segments import plan_task_sweep
 
     for h in heights:
-        ok, why = reacher.check(plan_sweep([h, 0, 0, 0, 0], task.start_xy, task.end_xy,
-                                           task.z_ref_m, task.step_m, heights).scene_T_cam)
+        ok, why = reacher.check(plan_task_sweep([h, 0, 0, 0, 0], task, heights).scene_T_cam)
         if not ok:
             raise UnreachableError(f"the {robot} cannot reach a constant sweep {h:.3f} m "
                                    f"above the subject ({why})",
@@ -378,7 +377,7 @@ def gain_check(rig_name: str, task, cfg, reacher, result):
     from surfcli import console
     from surfcli.rus.gain import GainReport, convergence_check, honest_gain
     from surfcli.rus.optimize import simulated_sweep
-    from surfcli.rus.sweep_trajectory import plan_sweep
+    from surfcli.rus.sweep_segments import plan_task_sweep
 
     conv = (convergence_check(result.rows, cfg.gain.level) if cfg.optimizer == "cem"
             else None)
@@ -392,8 +391,7 @@ def gain_check(rig_name: str, task, cfg, reacher, result):
                      f"again on {cfg.gain.resweeps} fresh noise seeds each")
 
     def reachable(c):
-        return reacher.check(plan_sweep(c, task.start_xy, task.end_xy, task.z_ref_m,
-                                        task.step_m, task.height_range_m).scene_T_cam)[0]
+        return reacher.check(plan_task_sweep(c, task, task.height_range_m).scene_T_cam)[0]
 
     sweep, close = simulated_sweep(task, cfg)
     try:
@@ -408,10 +406,10 @@ def gain_check(rig_name: str, task, cfg, reacher, result):
 def recommended_constant_body(best_body: dict, task, reacher, height_m: float) -> dict:
     """best.json's body for the constant sweep at ``height_m`` (the recommendation when the
     optimised sweep gains nothing measurable over it)."""
-    from surfcli.rus.sweep_trajectory import constant_coeffs, plan_sweep
+    from surfcli.rus.sweep_segments import plan_task_sweep
+    from surfcli.rus.sweep_trajectory import constant_coeffs
 
-    plan = plan_sweep(constant_coeffs(height_m), task.start_xy, task.end_xy, task.z_ref_m,
-                      task.step_m, task.height_range_m)
+    plan = plan_task_sweep(constant_coeffs(height_m), task, task.height_range_m)
     return {**best_body, "coeffs": plan.coeffs, "score": None, "heights_m": plan.heights_m,
             "poses": [{"index": i, "planned_base_T_cam": reacher.base_T_scene @ T,
                        "scene_T_cam": T} for i, T in enumerate(plan.scene_T_cam)]}

@@ -328,6 +328,28 @@ class RosbagRecording(Recording):
             self.robot = get_robot(opts.robot)
             self.joints = VectorTrack(np.array(jt), np.stack(jq), opts.sync_tolerance_s)
         self.sensor = f"rosbag:{self.depth_c[0].topic}"
+        self.rs_depth_units = self._librealsense_depth_units(r)
+
+    def _librealsense_depth_units(self, r) -> float | None:
+        """A RealSense recording's 16-bit depth is in its sensor's recorded ``Depth Units``
+        option (metres per unit: 1 mm on a D435, 0.1 mm on a D405), not ROS's millimetres:
+        the option of the depth topic's ``/device_0/sensor_N/`` sensor, if it has one."""
+        parts = self.depth_c[0].topic.split("/")
+        if len(parts) < 4 or parts[1] != "device_0" or not parts[2].startswith("sensor_"):
+            return None
+        pre = "/".join(parts[:3]) + "/option/"
+        conns = [c for c in r.connections
+                 if c.topic in (pre + "Depth Units/value", pre + "Depth_Units/value")]
+        for conn, _, raw in r.messages(connections=conns):
+            try:
+                units = float(self._deser(raw, conn).data)  # std_msgs Float32 or String
+            except (TypeError, ValueError):
+                continue
+            if units > 0:
+                self.notes.append(f"depth units {units:g} m (librealsense's Depth Units "
+                                  "option)")
+                return units
+        return None
 
     def _tf_frames(self, tf_c) -> list[str]:
         t = TfTree(0.0)
@@ -340,6 +362,16 @@ class RosbagRecording(Recording):
         try:
             return self.reader.deserialize(raw, conn.msgtype)
         except Exception as exc:  # noqa: BLE001 - a corrupt message is bad input
+            if conn.msgtype == IMAGE[0] and conn.topic.startswith("/device_0/") and \
+                    len(raw) > 4:
+                # librealsense's ROS 1 images: header "version" (ROS's frame_id) "1" and
+                # a float32 depth_units after the data, which ROS's Image does not have
+                try:
+                    msg = self.reader.deserialize(raw[:-4], conn.msgtype)
+                except Exception:  # noqa: BLE001 - not that either: report the first error
+                    msg = None
+                if msg is not None and msg.header.frame_id == "1":
+                    return msg
             raise InputError(f"{self.source}: a {conn.topic} message does not deserialise "
                              f"({type(exc).__name__}: {exc})") from None
 
@@ -397,6 +429,9 @@ class RosbagRecording(Recording):
                 need_pose(self, self.pose_source)
                 return None
             depth, scale, units = decode_depth(msg, f"{self.source}: {topic}")
+            if self.rs_depth_units is not None and units is not None:
+                scale = self.rs_depth_units
+                depth = np.multiply(units, np.float32(scale), dtype=np.float32)
             K, (w, h) = self._info_at(t)
             if (w, h) != (depth.shape[1], depth.shape[0]):
                 raise InputError(f"{self.source}: CameraInfo says {w}x{h} but the depth image "

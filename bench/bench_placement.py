@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 LENGTHS = (0.45, 0.55, 0.65)
@@ -43,16 +44,24 @@ def _read(path: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
+def phantom(root: Path, length: float, dx: float, dy: float, seed: int = 0) -> int:
+    """The case's scene folder (made once, shared by the arms and the free mount)."""
+    scene = root / f"scene_{length}_{dx}_{dy}"
+    if scene.exists():
+        return 0
+    rc, _ = _surfcli("sim", "phantom", "adult-leg", "--leg-length", str(length),
+                     "--torso-width", str(TORSO_WIDTH), "--offset-x", str(dx),
+                     "--offset-y", str(dy), "--seed", str(seed), "--out", str(scene))
+    return rc
+
+
 def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int = 0) -> dict:
     """One body, scanned by ``robot`` and by a free mount; the row of the table."""
     scene = root / f"scene_{length}_{dx}_{dy}"
-    if not scene.exists():
-        rc, _ = _surfcli("sim", "phantom", "adult-leg", "--leg-length", str(length),
-                         "--torso-width", str(TORSO_WIDTH), "--offset-x", str(dx),
-                         "--offset-y", str(dy), "--seed", str(seed), "--out", str(scene))
-        if rc:
-            return {"length_m": length, "dx_m": dx, "dy_m": dy, "robot": robot, "rc": rc,
-                    "note": "phantom failed"}
+    rc = phantom(root, length, dx, dy, seed)
+    if rc:
+        return {"length_m": length, "dx_m": dx, "dy_m": dy, "robot": robot, "rc": rc,
+                "note": "phantom failed"}
     row = {"length_m": length, "dx_m": dx, "dy_m": dy, "robot": robot}
     t0 = time.perf_counter()
     run = root / f"run_{length}_{dx}_{dy}_{robot}"
@@ -73,11 +82,13 @@ def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int 
                score=_read(run / "score" / "final.json").get("score"),
                coverage=_read(run / "usplan" / "evaluation.json").get("vessel_coverage"))
     if ext.get("extent"):
-        free = root / f"run_{length}_{dx}_{dy}_free"
+        # One free scan per body and extent: shared by the arms that chose that extent.
+        free = root / f"run_{length}_{dx}_{dy}_free_{ext['extent']}"
         if not (free / "score" / "final.json").is_file():
-            _surfcli("scan", str(free), "--job", "rus", "--quick", "--seed", str(seed),
-                     "--scene", str(scene), "--robot", "free", "--sweep-extent",
-                     ext["extent"], "--no-report")
+            row["rc_free"], _ = _surfcli(
+                "scan", str(free), "--job", "rus", "--quick", "--seed", str(seed),
+                "--scene", str(scene), "--robot", "free", "--sweep-extent", ext["extent"],
+                "--no-report")
         row["score_free"] = _read(free / "score" / "final.json").get("score")
         if row["score"] and row["score_free"]:
             row["score_vs_free"] = round(row["score"] / row["score_free"], 4)
@@ -118,15 +129,25 @@ def main() -> int:
     ap.add_argument("--root", default=None, help="keep the run directories here")
     ap.add_argument("--only-length", type=float, nargs="*", default=None)
     ap.add_argument("--robots", nargs="*", default=list(ROBOTS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="cases run at once (each runs its arm scan, then its free scan)")
     args = ap.parse_args()
+    if args.jobs < 1:
+        print("error: --jobs must be >= 1", file=sys.stderr)
+        return 2
     root = Path(args.root or tempfile.mkdtemp(prefix="bench_placement_"))
     root.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for length in args.only_length or LENGTHS:
-        for dx, dy in OFFSETS:
-            for robot in args.robots:
-                rows.append(case(root, length, dx, dy, robot))
-                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    bodies = [(length, dx, dy) for length in args.only_length or LENGTHS for dx, dy in OFFSETS]
+    for body in bodies:  # serially, so two cases of one body never build its scene at once
+        phantom(root, *body, seed=args.seed)
+    cases = [(*body, robot) for body in bodies for robot in args.robots]
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        futures = [pool.submit(case, root, *c, seed=args.seed) for c in cases]
+        rows = []
+        for f in futures:  # case order, whatever order they finish in
+            rows.append(f.result())
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     print(table(rows))
     return 0
 

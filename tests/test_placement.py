@@ -280,3 +280,33 @@ def test_the_arms_reach_is_the_binding_constraint(tmp_path, adult):
     res = placement.run(run, placement.Config(robot="ur5e", extent="subject", grid_m=0.1,
                                               along_m=0.2, across_m=0.0))
     assert res.body["proposal"]["reaches"] and res.body["robot"] == "ur5e"
+    # the body's far end (x = +0.62) is past the default base's reach: one grid step (0.1 m)
+    # toward the shift, beside the table as before, reaches up to 0.35 of the 0.36 m range
+    p = res.body["proposal"]
+    assert res.body["status"] == "move the robot"
+    assert p["base_xy"] == pytest.approx([0.1, -0.5]) and p["move_m"] == pytest.approx(0.1)
+    assert p["height_max_m"] == pytest.approx(0.35)
+
+
+def test_ur5e_default_placement_reaches_a_centred_adult_over_the_whole_range(tmp_path, adult):
+    """The centred 0.95 m adult body: its ends lie 0.47 m either side of the base, past the
+    UR3e's 0.5 m reach from 0.30 m beside the table (nearest reaches 92 % of the poses), and
+    within the UR5e's 0.85 m from 0.50 m beside it, at every height of 0.18-0.36 m."""
+    from surfcli.stages import placement
+
+    run = _localized_run(tmp_path, adult[0.0])
+    cfg = dict(extent="subject", grid_m=0.1, along_m=0.1, across_m=0.0)
+    res = placement.run(run, placement.Config(robot="ur5e", **cfg))
+    p = res.body["proposal"]
+    assert res.body["status"] == "current placement reaches" and p["move_m"] == 0.0
+    assert p["base_xy"] == pytest.approx([0.0, -0.5])
+    assert p["reached_at_lowest"] == 1.0 and p["height_max_m"] == pytest.approx(0.36)
+    with pytest.raises(NoAnswerError, match=r"no placement of the ur3e .*nearest: base at "
+                                            r"x = [+-]0\.\d\d, y = -0\.30 m .*reaches 9\d %"):
+        placement.run(run, placement.Config(robot="ur3e", **cfg))
+    # the clinical region (inguinal fold to mid-thigh) of the same body fits both arms
+    for robot, y in (("ur3e", -0.3), ("ur5e", -0.5)):
+        res = placement.run(run, placement.Config(robot=robot, **(cfg | {"extent": "region"})))
+        assert res.body["status"] == "current placement reaches"
+        assert res.body["proposal"]["base_xy"] == pytest.approx([0.0, y])
+        assert res.body["proposal"]["height_max_m"] == pytest.approx(0.36)

@@ -6,10 +6,14 @@ Per case: exit code, the sweep's extent and length, the placement step's move, t
 score, the vessel coverage of the probe plan, and the score of the free-mount scan (its
 ``--sweep-extent`` set to what the arm's scan chose, so both sweep the same region).
 
-The full matrix is 3 lengths × 5 placements × 2 arms (30 arm scans + 30 free scans, a few
-minutes each): run it with ``python bench/bench_placement.py [--only-length 0.65]``; the
-bench driver (``bench/run.py``) runs a reduced matrix (``QUICK_CASES``). Writes nothing in the
-repository; each case's run directory lives under a temporary folder.
+The full matrix is 3 lengths × 5 placements × 2 arms (30 arm scans + one free scan per body
+and extent, a few minutes each): run it with ``python bench/bench_placement.py --root DIR
+--jobs 2 [--robots ur3e] [--only-length 0.65] [--section docs/benchmarks.md]``. ``--jobs N``
+runs N cases at once (each its arm scan, then its free scan), the table keeps the case
+order; ``--root`` keeps the run directories, and a case whose scans are complete there is
+read, not re-run; ``--section`` writes the matrix as the ``placement`` section of the
+benchmarks report. The bench driver (``bench/run.py``) runs a reduced matrix
+(``QUICK_CASES``) in a temporary folder.
 """
 
 from __future__ import annotations
@@ -75,8 +79,10 @@ def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int 
     opt = _read(run / "optimize" / "optimize.json")
     ext = opt.get("sweep_extent") or {}
     place = _read(run / "placement" / "placement.json")
+    hr = opt.get("height_range_m")
     row.update(extent=ext.get("extent"), sweep_m=ext.get("length_m"),
                segments=ext.get("segments"),
+               heights_m=None if not hr else f"{hr[0]:.2f}-{hr[1]:.2f}",
                placement=place.get("status"),
                move_m=(place.get("proposal") or {}).get("move_m"),
                score=_read(run / "score" / "final.json").get("score"),
@@ -97,7 +103,8 @@ def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int 
 
 def table(rows: list[dict]) -> str:
     cols = ("length_m", "dx_m", "dy_m", "robot", "rc", "placement", "move_m", "extent",
-            "sweep_m", "segments", "score", "score_free", "score_vs_free", "coverage")
+            "sweep_m", "segments", "heights_m", "score", "score_free", "score_vs_free",
+            "coverage")
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         out.append("| " + " | ".join("" if r.get(c) is None else
@@ -106,22 +113,69 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
-def run() -> list[dict]:
-    """The reduced matrix for ``bench/run.py``: per case its score ratio to the free mount
+def _g(v) -> str:
+    return "-" if v is None else f"{v:.4f}"
+
+
+def bench_rows(rows: list[dict]) -> list[dict]:
+    """The cases as ``bench/run.py`` rows: per case its score ratio to the free mount
     (target >= 0.95) and its vessel coverage (target >= 0.95)."""
     out = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for length, dx, dy, robot in QUICK_CASES:
-            r = case(Path(tmp), length, dx, dy, robot)
-            name = f"adult-leg {length} m, offset ({dx:+.2f}, {dy:+.2f}), {robot}"
-            out.append({"name": f"{name}: score / free mount", "value":
-                        r.get("score_vs_free", float("nan")), "unit": "ratio",
-                        "target": ">= 0.95", "note": f"exit {r['rc']}, {r.get('extent')} "
-                        f"{r.get('sweep_m')} m, {r.get('placement')}"})
-            out.append({"name": f"{name}: vessel coverage", "value":
-                        r.get("coverage") or float("nan"), "unit": "", "target": ">= 0.95",
-                        "note": ""})
+    for r in rows:
+        length, dx, dy, robot = r["length_m"], r["dx_m"], r["dy_m"], r["robot"]
+        name = f"adult-leg {length} m, offset ({dx:+.2f}, {dy:+.2f}), {robot}"
+        out.append({"name": f"{name}: score / free mount", "value":
+                    r.get("score_vs_free", float("nan")), "unit": "ratio",
+                    "target": ">= 0.95", "note": f"exit {r['rc']}, {r.get('extent')} "
+                    f"{r.get('sweep_m')} m, heights {r.get('heights_m')} m, {r.get('placement')}, score {_g(r.get('score'))} "
+                    f"vs free {_g(r.get('score_free'))}"})
+        out.append({"name": f"{name}: vessel coverage", "value":
+                    r.get("coverage") or float("nan"), "unit": "", "target": ">= 0.95",
+                    "note": ""})
     return out
+
+
+def run() -> list[dict]:
+    """The reduced matrix for ``bench/run.py`` (``QUICK_CASES``), see ``bench_rows``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return bench_rows([case(Path(tmp), *c) for c in QUICK_CASES])
+
+
+def write_section(out: Path, rows: list[dict], seconds: float, command: str) -> None:
+    """Write ``rows`` as the ``placement`` section of the benchmarks report ``out`` in
+    ``bench/run.py``'s format (its other sections kept as they are), atomically."""
+    import importlib.util
+    import os
+    from datetime import datetime, timezone
+
+    spec = importlib.util.spec_from_file_location("bench_run", Path(__file__).with_name("run.py"))
+    driver = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(driver)  # type: ignore[union-attr]
+    lines = ["# Benchmarks", "", "## placement", "",
+             f"The full matrix: `{command}`.", "",
+             "| measure | value | unit | target | note |", "| --- | --- | --- | --- | --- |"]
+    for r in bench_rows(rows):
+        lines.append(f"| {r['name']} | {driver._fmt(r['value'])} | {r['unit']} | "
+                     f"{r['target']} | {r['note']} |")
+    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M")
+    lines += ["", f"({seconds:.1f} s to measure, {now} UTC, load average "
+                  f"{os.getloadavg()[0]:.1f} at the end)", ""]
+    section = "\n".join(lines[2:-1]) + "\n"
+    if out.exists():
+        # Replace the report's placement section in place, or add it before the first
+        # section that sorts after it; the other sections keep their text and order.
+        head, secs = driver._sections(out.read_text())
+        names = list(secs)
+        secs["placement"] = section
+        if "placement" not in names:
+            names.insert(next((i for i, n in enumerate(names) if n > "placement"),
+                              len(names)), "placement")
+        text = head.rstrip("\n") + "\n\n" + "\n".join(secs[n] for n in names)
+    else:
+        text = "# Benchmarks\n\n" + section
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, out)
 
 
 def main() -> int:
@@ -132,7 +186,10 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=1,
                     help="cases run at once (each runs its arm scan, then its free scan)")
+    ap.add_argument("--section", default=None, metavar="BENCHMARKS_MD",
+                    help="merge the matrix as the 'placement' section into this report")
     args = ap.parse_args()
+    t0 = time.perf_counter()
     if args.jobs < 1:
         print("error: --jobs must be >= 1", file=sys.stderr)
         return 2
@@ -149,6 +206,9 @@ def main() -> int:
             rows.append(f.result())
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     print(table(rows))
+    if args.section:
+        write_section(Path(args.section), rows, time.perf_counter() - t0,
+                      "python bench/bench_placement.py " + " ".join(sys.argv[1:]))
     return 0
 
 

@@ -59,23 +59,34 @@ def phantom(root: Path, length: float, dx: float, dy: float, seed: int = 0) -> i
     return rc
 
 
-def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int = 0) -> dict:
-    """One body, scanned by ``robot`` and by a free mount; the row of the table."""
+def _state_rc(run: Path) -> int | None:
+    """The exit code a scan's ``state.json`` implies: 0 complete, 1 a step failed, None
+    not run (or still running)."""
+    state = _read(run / "scan" / "state.json")
+    steps = state.get("steps", [])
+    if steps and all(st.get("status") == "done" for st in steps):
+        return 0
+    return 1 if any(st.get("status") == "failed" for st in steps) else None
+
+
+def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int = 0,
+         scan: bool = True) -> dict:
+    """One body, scanned by ``robot`` and by a free mount; the row of the table. A scan
+    complete in ``root`` (an earlier run of the bench) is read, not re-run; with
+    ``scan=False`` nothing is run, and a case not scanned yet has ``rc`` None."""
     scene = root / f"scene_{length}_{dx}_{dy}"
-    rc = phantom(root, length, dx, dy, seed)
+    rc = phantom(root, length, dx, dy, seed) if scan else 0
     if rc:
         return {"length_m": length, "dx_m": dx, "dy_m": dy, "robot": robot, "rc": rc,
                 "note": "phantom failed"}
     row = {"length_m": length, "dx_m": dx, "dy_m": dy, "robot": robot}
-    t0 = time.perf_counter()
     run = root / f"run_{length}_{dx}_{dy}_{robot}"
-    state = _read(run / "scan" / "state.json")
-    if state and all(st.get("status") == "done" for st in state.get("steps", [])):
-        rc = 0  # a complete scan of this case from an earlier run of the bench (--root)
-    else:
+    rc = _state_rc(run)
+    if rc != 0 and scan:
         rc, _ = _surfcli("scan", str(run), "--job", "rus", "--quick", "--seed", str(seed),
                          "--scene", str(scene), "--robot", robot)
-    row.update(rc=rc, seconds=round(time.perf_counter() - t0, 1))
+    steps = _read(run / "scan" / "state.json").get("steps", [])
+    row.update(rc=rc, scan_s=round(sum(st.get("seconds") or 0.0 for st in steps), 1))
     opt = _read(run / "optimize" / "optimize.json")
     ext = opt.get("sweep_extent") or {}
     place = _read(run / "placement" / "placement.json")
@@ -90,7 +101,8 @@ def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int 
     if ext.get("extent"):
         # One free scan per body and extent: shared by the arms that chose that extent.
         free = root / f"run_{length}_{dx}_{dy}_free_{ext['extent']}"
-        if not (free / "score" / "final.json").is_file():
+        row["rc_free"] = _state_rc(free)
+        if scan and not (free / "score" / "final.json").is_file():
             row["rc_free"], _ = _surfcli(
                 "scan", str(free), "--job", "rus", "--quick", "--seed", str(seed),
                 "--scene", str(scene), "--robot", "free", "--sweep-extent", ext["extent"],
@@ -103,8 +115,8 @@ def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int 
 
 def table(rows: list[dict]) -> str:
     cols = ("length_m", "dx_m", "dy_m", "robot", "rc", "placement", "move_m", "extent",
-            "sweep_m", "segments", "heights_m", "score", "score_free", "score_vs_free",
-            "coverage")
+            "sweep_m", "segments", "heights_m", "score", "rc_free", "score_free",
+            "score_vs_free", "coverage")
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         out.append("| " + " | ".join("" if r.get(c) is None else
@@ -186,6 +198,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=1,
                     help="cases run at once (each runs its arm scan, then its free scan)")
+    ap.add_argument("--no-scan", action="store_true",
+                    help="run nothing: tabulate the scans already in --root")
     ap.add_argument("--section", default=None, metavar="BENCHMARKS_MD",
                     help="merge the matrix as the 'placement' section into this report")
     args = ap.parse_args()
@@ -196,11 +210,13 @@ def main() -> int:
     root = Path(args.root or tempfile.mkdtemp(prefix="bench_placement_"))
     root.mkdir(parents=True, exist_ok=True)
     bodies = [(length, dx, dy) for length in args.only_length or LENGTHS for dx, dy in OFFSETS]
-    for body in bodies:  # serially, so two cases of one body never build its scene at once
-        phantom(root, *body, seed=args.seed)
+    if not args.no_scan:
+        for body in bodies:  # serially: two cases of one body never build its scene at once
+            phantom(root, *body, seed=args.seed)
     cases = [(*body, robot) for body in bodies for robot in args.robots]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = [pool.submit(case, root, *c, seed=args.seed) for c in cases]
+        futures = [pool.submit(case, root, *c, seed=args.seed, scan=not args.no_scan)
+                   for c in cases]
         rows = []
         for f in futures:  # case order, whatever order they finish in
             rows.append(f.result())

@@ -310,3 +310,22 @@ def test_ur5e_default_placement_reaches_a_centred_adult_over_the_whole_range(tmp
         assert res.body["status"] == "current placement reaches"
         assert res.body["proposal"]["base_xy"] == pytest.approx([0.0, y])
         assert res.body["proposal"]["height_max_m"] == pytest.approx(0.36)
+
+
+@pytest.mark.parametrize("robot", ["ur3e", "ur5e"])
+def test_rus_scan_plans_the_probe_for_the_arm_it_places(tmp_path, robot):
+    """``scan --job rus --robot R``: placement, optimize and usplan all use R, so usplan
+    accepts the placement's rig file (it refuses a rig of another robot)."""
+    from surfcli.jobs.plans import ScanOptions, build_steps
+
+    steps = {s.name: s for s in build_steps(ScanOptions(job="rus", robot=robot,
+                                                        scene=str(tmp_path)))}
+    assert steps["placement"].config["robot"] == robot
+    assert steps["optimize"].config["optimize"]["robot"] == robot
+    cfg = steps["usplan"].build(tmp_path)
+    assert cfg.usplan.robot == robot and cfg.placement.endswith("placement/rig.json")
+    # a free mount has no placement: the probe is planned for the default arm
+    free = {s.name: s for s in build_steps(ScanOptions(job="rus", robot="free",
+                                                       scene=str(tmp_path)))}
+    assert "placement" not in free
+    assert free["usplan"].build(tmp_path).usplan.robot == "ur3e"

@@ -158,7 +158,11 @@ def build_steps(opts: ScanOptions) -> list[Step]:
         steps.append(Step("usplan", "usplan", {"scene": scene, "rig": opts.rig, **_rig(opts),
                                                "placement": None if (hw or free) else
                                                f"{RUN}/{PLACEMENT_RIG}",
-                                               "usplan": {"side": opts.side}},
+                                               # the probe is planned for the scan's arm
+                                               # (a free mount's: the default UR3e)
+                                               "usplan": {"side": opts.side,
+                                                          **({} if free or hw else
+                                                             {"robot": opts.robot})}},
                           title=f"probe plan ({opts.side} leg)"))
     else:
         views = opts.max_views or (2 if opts.quick else 8)

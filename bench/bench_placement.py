@@ -83,8 +83,11 @@ def case(root: Path, length: float, dx: float, dy: float, robot: str, seed: int 
     run = root / f"run_{length}_{dx}_{dy}_{robot}"
     rc = _state_rc(run)
     if rc != 0 and scan:
-        rc, _ = _surfcli("scan", str(run), "--job", "rus", "--quick", "--seed", str(seed),
-                         "--scene", str(scene), "--robot", robot)
+        if (run / "scan" / "state.json").is_file():   # an unfinished or failed scan: resume
+            rc, _ = _surfcli("scan", str(run), "--resume")
+        else:
+            rc, _ = _surfcli("scan", str(run), "--job", "rus", "--quick", "--seed", str(seed),
+                             "--scene", str(scene), "--robot", robot)
     steps = _read(run / "scan" / "state.json").get("steps", [])
     row.update(rc=rc, scan_s=round(sum(st.get("seconds") or 0.0 for st in steps), 1))
     opt = _read(run / "optimize" / "optimize.json")

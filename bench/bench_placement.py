@@ -167,7 +167,10 @@ def write_section(out: Path, rows: list[dict], seconds: float, command: str) -> 
     driver = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(driver)  # type: ignore[union-attr]
     lines = ["# Benchmarks", "", "## placement", "",
-             f"The full matrix: `{command}`.", "",
+             f"The full matrix: `{command}. A ratio of exactly 1 means the arm reached "
+             "the whole height range (0.18-0.36 m, in the note): the optimisation then "
+             "searches what the free mount searches and draws the same sweeps. Other ratios "
+             "compare two single final sweeps, each a few % noisy (docs/placement.md).", "",
              "| measure | value | unit | target | note |", "| --- | --- | --- | --- | --- |"]
     for r in bench_rows(rows):
         lines.append(f"| {r['name']} | {driver._fmt(r['value'])} | {r['unit']} | "
@@ -226,8 +229,14 @@ def main() -> int:
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     print(table(rows))
     if args.section:
-        write_section(Path(args.section), rows, time.perf_counter() - t0,
-                      "python bench/bench_placement.py " + " ".join(sys.argv[1:]))
+        cmd = "python bench/bench_placement.py " + " ".join(sys.argv[1:])
+        if args.no_scan:  # the time is the arm scans' own (their steps' seconds)
+            cmd += "` (reading the scans the same command without `--no-scan` made)"
+            secs = sum(r.get("scan_s") or 0.0 for r in rows)
+        else:
+            cmd += "`"
+            secs = time.perf_counter() - t0
+        write_section(Path(args.section), rows, secs, cmd)
     return 0
 
 

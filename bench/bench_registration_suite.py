@@ -81,7 +81,7 @@ def _pair_seconds(name: str = "table_scene_mug_stereo_textured.pcd", repeats: in
         t_prep.append(time.perf_counter() - t0)
         for key, ts in (("new", t_new), ("open3d", t_ref)):
             for pc in (a, b):  # no cache carried from one run to the next
-                for k in ("_trees", "_medium", "_own_noise"):
+                for k in ("_trees", "_medium", "_own_noise", "_polish_noise"):
                     pc.__dict__.pop(k, None)
             t0 = time.perf_counter()
             if key == "new":

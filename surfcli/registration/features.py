@@ -91,6 +91,16 @@ class PreparedCloud:
     subject: object = None
     """The fine cloud without the support plane (the same object as ``fine`` when no plane
     was dropped); RANSAC's start is judged on it, the ICP steps run on ``fine``."""
+    sample: object = None
+    """The input's own points thinned by their order (every k-th, ``_ordered_sample``),
+    with normals, support plane included: the cloud of the last ICP steps (``pairwise``,
+    "Polish"). Unlike a voxel grid it does not depend on where the cloud lies, so a moved
+    copy of a scan keeps the same points. None (fewer than 10 points) falls back to
+    ``fine``."""
+
+    @property
+    def polish(self):
+        return self.fine if self.sample is None else self.sample
 
     @property
     def fine_subject(self):
@@ -143,6 +153,32 @@ def _sparse_radius(points: np.ndarray, radius: float, k: int = 6, factor: float 
     return radius if dk <= radius else factor * dk
 
 
+def _ordered_sample(cloud: Cloud, config: FeatureConfig, viewpoint, sample: int = 2000):
+    """``PreparedCloud.sample``: every k-th input point with normals as the fine cloud's.
+    k follows the input's spacing s (the median distance to the nearest other point, of
+    ``sample`` points taken by their order): ``ceil((fine voxel / s)^2 / 3)``, about the
+    input's points per fine voxel (a scan finer than the voxel keeps about as many points
+    as its fine cloud; one as sparse as it keeps all). Neither k nor the chosen points
+    depend on where the cloud lies, so a moved copy of a scan yields the same points."""
+    from scipy.spatial import cKDTree
+
+    P = cloud.points
+    if len(P) < 10:
+        return None
+    probe = np.linspace(0, len(P) - 1, min(sample, len(P))).astype(int)
+    d, _ = cKDTree(P).query(P[probe], k=2, workers=-1)
+    s = float(np.median(d[:, 1]))
+    k = 1 if s <= 0 else max(1, int(np.ceil((config.fine_voxel_m / s) ** 2 / 3.0)))
+    idx = np.arange(0, len(P), k)
+    if len(idx) < 10:
+        return None
+    smp = to_o3d(Cloud(P[idx], None if cloud.colors is None else cloud.colors[idx],
+                       None if cloud.normals is None else cloud.normals[idx]))
+    _normals(smp, config.normal_radius_voxels * config.fine_voxel_m, config.normal_max_nn,
+             viewpoint)
+    return smp
+
+
 def _drop_near(pcd, kept_fine, radius: float):
     """Points of ``pcd`` within ``radius`` of the kept fine points (the coarse cloud is built
     from what survives the support-plane removal)."""
@@ -184,6 +220,7 @@ def prepare(cloud: Cloud, config: FeatureConfig | None = None,
     _normals(fine, config.normal_radius_voxels * config.fine_voxel_m, config.normal_max_nn,
              viewpoint)
     subject = None
+    plane_dropped = False
     if config.drop_support_plane and len(fine.points) >= 100:
         o3d.utility.random.seed(0)
         _, inl = fine.segment_plane(config.support_plane_distance_m, 3, 200)
@@ -194,13 +231,15 @@ def prepare(cloud: Cloud, config: FeatureConfig | None = None,
             subject = fine.select_by_index(np.flatnonzero(keep))
             pcd = _drop_near(pcd, subject, config.coarse_voxel_m)
             if not config.support_plane_in_icp:
-                fine, subject = subject, None
+                fine, subject, plane_dropped = subject, None, True
             else:
                 plane = fine.select_by_index(np.asarray(inl))
                 if config.support_plane_icp_voxel_m > config.fine_voxel_m:
                     plane = plane.voxel_down_sample(config.support_plane_icp_voxel_m)
                     plane.normalize_normals()
                 fine = subject + plane
+    # The polish steps keep the support plane; with it dropped everywhere they use ``fine``.
+    sample = None if plane_dropped else _ordered_sample(cloud, config, viewpoint)
     coarse = pcd.voxel_down_sample(config.coarse_voxel_m)
     if coarse.has_normals():
         coarse.normalize_normals()
@@ -212,4 +251,4 @@ def prepare(cloud: Cloud, config: FeatureConfig | None = None,
             radius=config.fpfh_radius_voxels * config.coarse_voxel_m,
             max_nn=config.fpfh_max_nn))
     return PreparedCloud(fine=fine, coarse=coarse, fpfh=fpfh, n_input=len(cloud),
-                         subject=subject)
+                         subject=subject, sample=sample)

@@ -376,14 +376,39 @@ def overlap_scores(source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
     return _score(source, target, T, distance)
 
 
-def _polish(source, target, T: np.ndarray, config: PairwiseConfig, own: float, it: int,
-            rel: float, name: str, stages: list, trees: _Trees) -> np.ndarray:
-    """The polish steps (module docstring) from ``T``; a step that matches fewer than
-    ``validity.min_correspondences`` points is no evidence and ends the polishing."""
-    for d in config.polish_distances_m:
-        if not (np.isfinite(own) and d >= config.polish_noise_ratio * own):
-            break
-        r = _icp(source, target, d, T, it, rel, trees)
+def _polish_noise(p: PreparedCloud) -> float:
+    """``validity.own_residual`` of the polish cloud (cached)."""
+    from scipy.spatial import cKDTree
+
+    cache = p.__dict__
+    if "_polish_noise" not in cache:
+        pts, nrm = _arrays(p.polish)
+        cache["_polish_noise"] = own_residual(pts, nrm, tree=cKDTree(pts))
+    return cache["_polish_noise"]
+
+
+def _polish(source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
+            config: PairwiseConfig, it: int, rel: float, name: str, stages: list,
+            trees: _Trees, on_sample: bool = True) -> np.ndarray:
+    """The polish steps (module docstring) from ``T``: each distance of
+    ``polish_distances_m`` that is at least ``polish_noise_ratio`` times the clouds' own
+    residual (the mean of both). ``on_sample``: on the polish clouds
+    (``PreparedCloud.polish``), and at the fine distance when no polish distance clears
+    their noise; otherwise on the fine voxel clouds, gated by their own residual. A step
+    that matches fewer than ``validity.min_correspondences`` points is no evidence and ends
+    the polishing."""
+    if on_sample:
+        a, b = source.polish, target.polish
+        own = float(np.nanmean([_polish_noise(source), _polish_noise(target)]))
+    else:
+        a, b = source.fine, target.fine
+        own = float(np.nanmean([_own_noise(source), _own_noise(target)]))
+    ds = [d for d in config.polish_distances_m
+          if np.isfinite(own) and d >= config.polish_noise_ratio * own]
+    if on_sample and not ds:
+        ds = [config.fine_icp_distance_m]
+    for d in ds:
+        r = _icp(a, b, d, T, it, rel, trees)
         if len(r.correspondence_set) < config.validity.min_correspondences:
             break
         stages.append(_stage(f"{name}_{1000 * d:g}mm", r))
@@ -499,8 +524,8 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
     best = merged[0]
     stages += [best["stage_coarse"], best["stage_fine"]]
     own = float(np.nanmean([_own_noise(source), _own_noise(target)]))
-    T = _polish(source.fine, target.fine, best["T"], config, own, it, rel, "polish_icp", stages,
-                trees)
+    T = _polish(source, target, best["T"], config, it, rel, "polish_icp", stages, trees,
+                on_sample=False)
     if T is not best["T"]:
         f, fr, rmse, n = _score(source, target, T, config.fine_icp_distance_m)
         best.update(T=T, fitness_f=f, fitness_r=fr, rmse=rmse, n=n, score=0.5 * (f + fr))
@@ -512,12 +537,14 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
     # -- evidence ---------------------------------------------------------------------
     # From the answer's inverse a right answer converges in a few iterations; a wrong one
     # moves away, which a bounded run shows as well.
-    # The backward run takes the same steps as the forward one (5 mm, then the polish).
+    # The backward run takes the forward run's steps (5 mm, then the polish) on the fine
+    # voxel clouds alone: a second sampling of both surfaces, so the two directions are
+    # estimates from different points.
     back = _icp(target.fine, source.fine, config.fine_icp_distance_m, np.linalg.inv(T),
                 min(it, 30), rel, trees)
     stages.append(_stage("backward_fine_icp", back))
-    T_back = _polish(target.fine, source.fine, np.asarray(back.transformation).copy(), config,
-                     own, min(it, 30), rel, "backward_polish_icp", stages, trees)
+    T_back = _polish(target, source, np.asarray(back.transformation).copy(), config,
+                     min(it, 30), rel, "backward_polish_icp", stages, trees, on_sample=False)
     fb = pose_distance(T, np.linalg.inv(T_back), centre, radius)
     sp, sn = _arrays(source.fine_subject)
     tp, tn = _arrays(target.fine_subject)
@@ -577,6 +604,16 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
         "own_residual_m": own, "cross_residual_m": cross, "forward_backward_m": fb,
         "conditioning": cond, "hessian_eigenvalues": [float(v) for v in eig],
         "correction_m": moved, "correction_deg": turned}
+    # The checks judge the answer on the voxel clouds; the pose reported is its refinement
+    # on the polish clouds (module docstring, "Polish"), when that stays within the
+    # forward-backward bound of it (a surface that lets ICP slide keeps the judged pose).
+    T_s = _polish(source, target, T, config, it, rel, "sample_polish_icp", stages, trees) \
+        if source.sample is not None and target.sample is not None else T
+    shift = pose_distance(T_s, T, centre, radius)
+    evidence["sample_polish_m"] = shift
+    evidence["sample_polish_used"] = bool(shift <= vc.forward_backward_m)
+    if evidence["sample_polish_used"]:
+        T = T_s
     return PairwiseResult(source=source_index, target=target_index, target_T_source=T,
                           fitness=f, fitness_reverse=fr, inlier_rmse=rmse, information=info,
                           failed="; ".join(c.message for c in bad) or None,

@@ -176,3 +176,29 @@ def test_the_bunny_pair_lands_on_stanfords_published_alignment(cli, tmp_path):
     assert np.degrees(np.linalg.norm(rotvec)) == pytest.approx(34.27, abs=1.0)
     assert abs(rotvec[1]) / np.linalg.norm(rotvec) > 0.99  # about the vertical axis
     assert np.linalg.norm(T[:3, 3] - (-0.0520211, -0.000383981, -0.0109223)) < 0.003
+
+
+@pytest.mark.parametrize("n, seed", [(2500, 0), (5000, 1)])
+def test_an_exact_copy_of_a_sparse_noisy_scan_converges_to_zero(n, seed):
+    """A wavy surface sampled at random about as sparsely as the 2 mm fine voxel, with
+    0.6 mm noise (so the 1 mm polish step does not run), and its exact copy moved 20 deg /
+    37 mm: the voxel grid samples the two differently (their answer alone stopped
+    0.10-0.18 deg off), the last refinement on the input's own points does not, and the
+    copy comes back within 0.05 deg / 0.5 mm (in fact to rounding), ok."""
+    from surfcli.registration.features import prepare
+    from surfcli.registration.pairwise import align_pair
+    from surfcli.registration.validity_suite import errors
+
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-0.05, 0.05, (n, 2))
+    z = 0.012 * np.sin(60 * xy[:, 0] + 1) * np.cos(45 * xy[:, 1]) + \
+        0.01 * np.exp(-((xy[:, 0] - 0.02) ** 2 + (xy[:, 1] + 0.01) ** 2) / 0.0004)
+    P = np.column_stack([xy, z]) + rng.normal(0.0, 0.0006, (n, 3))
+    T = make_pose(Rotation.from_rotvec(np.radians(20) * np.array([0.48, 0.6, 0.64])).as_matrix(),
+                  [0.03, -0.02, 0.01])
+    r = align_pair(prepare(Cloud(P @ T[:3, :3].T + T[:3, 3])), prepare(Cloud(P)))
+    rot, disp = errors(r.target_T_source, T, P)
+    assert r.ok, r.reasons
+    assert r.evidence["sample_polish_used"]
+    assert rot <= 0.05 and disp <= 0.0005, (rot, disp)
+    assert rot < 1e-3 and disp < 1e-5, (rot, disp)

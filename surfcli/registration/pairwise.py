@@ -28,6 +28,17 @@ Decisions where the paper is silent:
   ICP converged (a thousand iterations end at the same pose). Within a voxel only the
   neighbours that sample the same patch are matched, and an exact copy comes back within
   hundredths of a millimetre. The checks are still measured at the 5 mm gate.
+- **Last refinement on the input's own points.** A voxel grid samples a moved copy
+  differently, and where the scan is about as sparse as the voxel, or its noise keeps the
+  1 mm step from running, the voxel clouds' minimum stayed 0.1 deg / 0.5 mm off on an exact
+  copy (simulated wound frames thinned to 3,000 points). The judged answer is therefore
+  refined once more on ``PreparedCloud.polish``, every k-th input point in the input's
+  order (a choice that does not depend on the pose, so an exact copy keeps the same
+  points): the polish distances that clear those points' own noise, or the 5 mm distance
+  when none does. The refinement is reported when it moves the answer by at most
+  ``forward_backward_m`` (a plane or a cylinder lets ICP slide, and the slid pose is not
+  what the checks judged); the checks, measured on the voxel clouds, are those of the
+  judged answer.
 - **Scored symmetrically.** A candidate's score is the mean of the matched shares in both
   directions at the fine distance, on the subject (the support plane's thinned points lie a
   plane voxel apart and score alike wherever they slide).

@@ -390,3 +390,40 @@ def test_choose_capture_prefers_the_only_registered_capture(tmp_path):
     (tmp_path / "run/register/top").mkdir()
     with pytest.raises(InputError, match="3 captures"):  # two registered: the user chooses
         run.choose_capture(None, registered=True)
+
+
+@pytest.mark.parametrize("data", ["binary", "binary_compressed", "ascii"])
+def test_pcd_header_declaring_more_points_than_the_file_holds_is_refused(cli, tmp_path, rng,
+                                                                         data):
+    """A PCD of 10 points whose header declares 100 million: refused from the header and the
+    file's size, before anything is allocated (Open3D would ask for 1.2 GB); through the CLI
+    one line naming the file and the counts, exit 2, no run written. The file as written
+    reads back."""
+    import open3d as o3d
+
+    pts = rng.normal(size=(10, 3))
+    good = tmp_path / f"{data}.pcd"
+    o3d.io.write_point_cloud(str(good), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)),
+                             write_ascii=data == "ascii", compressed=data == "binary_compressed")
+    assert np.allclose(read_cloud(good).points, pts, atol=1e-6)
+    raw = good.read_bytes()
+    assert b"\nWIDTH 10\n" in raw and b"\nPOINTS 10\n" in raw
+    bad = tmp_path / f"{data}_big.pcd"
+    bad.write_bytes(raw.replace(b"\nWIDTH 10\n", b"\nWIDTH 100000000\n")
+                    .replace(b"\nPOINTS 10\n", b"\nPOINTS 100000000\n"))
+    with pytest.raises(InputError, match="declares 100000000 points"):
+        read_cloud(bad)
+    r = cli("localize", tmp_path / "run", "--input", bad)
+    assert r.code == 2, r
+    assert str(bad) in r.err and "100000000" in r.err and "Traceback" not in r.err
+    assert len(r.err.strip().splitlines()) <= 2  # the error line, and a hint at most
+    assert not (tmp_path / "run" / "run.json").exists()
+
+
+def test_pcd_header_with_points_unequal_to_width_times_height_is_refused(tmp_path):
+    p = tmp_path / "c.pcd"
+    p.write_bytes(b"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
+                  b"COUNT 1 1 1\nWIDTH 3\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 4\n"
+                  b"DATA ascii\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n")
+    with pytest.raises(InputError, match="POINTS 4 but WIDTH x HEIGHT 3 x 1 = 3"):
+        read_cloud(p)

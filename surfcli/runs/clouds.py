@@ -159,6 +159,10 @@ def _read_o3d(path: Path) -> Cloud:
         from surfcli.runs.ply import check_ply
 
         check_ply(path)
+    elif path.suffix.lower() == ".pcd":  # Open3D allocates the points a header declares
+        from surfcli.runs.pcd import check_pcd
+
+        check_pcd(path)
     try:
         with native_stdout_to_stderr():  # Open3D reports a bad file on fd 1
             pcd = o3d.t.io.read_point_cloud(str(path), remove_nan_points=False,
@@ -227,9 +231,6 @@ def read_cloud(path: str | Path, min_points: int = 1, units: str = "m") -> Cloud
         raise
     except (ValueError, RuntimeError) as exc:
         raise InputError(f"{path}: cannot read cloud ({exc})") from None
-    except MemoryError as exc:  # a header that declares more points than the file holds
-        raise InputError(f"{path}: the cloud does not fit in memory ({exc}); its header may "
-                         "declare more points than the file holds") from None
     return check_cloud(cloud, str(path), min_points, units)
 
 

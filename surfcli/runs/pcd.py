@@ -1,0 +1,128 @@
+"""The header of a PCD file, checked against the file before Open3D reads it.
+
+Open3D's PCD reader allocates the point count the header declares before it reads the data,
+so a header that claims 100 million points in a file holding 10 asks for gigabytes. Every
+PCD surfcli reads (``runs/clouds.py``) passes ``check_pcd`` first: the header must be well
+formed, and the data it declares must fit in the file (binary: POINTS x the point's bytes;
+binary_compressed: the compressed block the file holds, and an uncompressed size of POINTS x
+the point's bytes; ascii: at least POINTS lines). A mismatch is one ``InputError`` line.
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+from surfcli.errors import InputError
+
+MAX_HEADER_BYTES = 1 << 16
+"""A PCD header is a dozen short lines; one without its DATA line in this many bytes is
+refused."""
+LZF_MAX_RATIO = 90
+"""LZF, the compression of ``binary_compressed``, writes at least 3 bytes per 264 output
+bytes (its longest back reference): an uncompressed size above this many times the
+compressed one cannot be the block's."""
+_SIZES = {"I": (1, 2, 4, 8), "U": (1, 2, 4, 8), "F": (4, 8)}
+
+
+def _header(path: Path, head: bytes) -> tuple[dict[str, list[str]], int]:
+    """The header's keywords with their values, and the offset of the data."""
+    fields: dict[str, list[str]] = {}
+    pos = 0
+    while True:
+        nl = head.find(b"\n", pos)
+        if nl < 0:
+            raise InputError(f"{path}: malformed PCD header (no DATA line in the first "
+                             f"{MAX_HEADER_BYTES} bytes)")
+        try:
+            words = head[pos:nl].decode("ascii").split()
+        except UnicodeDecodeError:
+            raise InputError(f"{path}: malformed PCD header (not ASCII)") from None
+        pos = nl + 1
+        if not words or words[0].startswith("#"):
+            continue
+        fields[words[0].upper()] = words[1:]
+        if words[0].upper() == "DATA":
+            return fields, pos
+
+
+def _int(path: Path, fields: dict[str, list[str]], key: str) -> int | None:
+    if key not in fields:
+        return None
+    v = fields[key]
+    if len(v) != 1 or not v[0].isdigit():
+        raise InputError(f"{path}: malformed PCD header ({key} {' '.join(v)!r} is not a "
+                         "count)")
+    return int(v[0])
+
+
+def check_pcd(path: Path) -> None:
+    """Check a PCD file's header against its size before Open3D allocates what the header
+    declares (module docstring). ``InputError`` names the file and the mismatch."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(MAX_HEADER_BYTES)
+    fields, offset = _header(path, head)
+    names = fields.get("FIELDS", [])
+    if not names:
+        raise InputError(f"{path}: malformed PCD header (no FIELDS)")
+    sizes, types = fields.get("SIZE", []), fields.get("TYPE", [])
+    counts = fields.get("COUNT", ["1"] * len(names))
+    if not (len(sizes) == len(types) == len(counts) == len(names)):
+        raise InputError(f"{path}: malformed PCD header ({len(names)} FIELDS, {len(sizes)} "
+                         f"SIZE, {len(types)} TYPE, {len(counts)} COUNT)")
+    point_bytes = 0
+    for s, t, c in zip(sizes, types, counts):
+        if not (s.isdigit() and c.isdigit()) or int(s) not in _SIZES.get(t.upper(), ()) \
+                or int(c) < 1:
+            raise InputError(f"{path}: malformed PCD header (field SIZE {s} TYPE {t} "
+                             f"COUNT {c})")
+        point_bytes += int(s) * int(c)
+    width, height, points = (_int(path, fields, k) for k in ("WIDTH", "HEIGHT", "POINTS"))
+    if width is None or height is None:
+        raise InputError(f"{path}: malformed PCD header (no WIDTH or HEIGHT)")
+    if points is None:
+        points = width * height
+    elif points != width * height:
+        raise InputError(f"{path}: PCD header declares POINTS {points} but WIDTH x HEIGHT "
+                         f"{width} x {height} = {width * height}")
+    data = [w.lower() for w in fields["DATA"]]
+    body = size - offset
+    need = points * point_bytes
+    if data == ["binary"]:
+        if body < need:
+            raise InputError(f"{path}: PCD header declares {points} points of {point_bytes} "
+                             f"bytes ({need} bytes of binary data), the file holds {body}")
+    elif data == ["binary_compressed"]:
+        if points == 0:
+            return
+        if body < 8:
+            raise InputError(f"{path}: PCD header declares {points} points, the file holds "
+                             f"{body} bytes of compressed data (no block sizes)")
+        with open(path, "rb") as fh:
+            fh.seek(offset)
+            compressed, uncompressed = struct.unpack("<II", fh.read(8))
+        if uncompressed != need or compressed > body - 8 or \
+                uncompressed > LZF_MAX_RATIO * compressed:
+            raise InputError(f"{path}: PCD header declares {points} points of {point_bytes} "
+                             f"bytes ({need} bytes), the file holds a compressed block of "
+                             f"{compressed} bytes ({body - 8} present) that unpacks to "
+                             f"{uncompressed}")
+    elif data == ["ascii"]:
+        with open(path, "rb") as fh:
+            fh.seek(offset)
+            lines = sum(chunk.count(b"\n") for chunk in iter(lambda: fh.read(1 << 20), b""))
+        if size > offset and not _ends_with_newline(path):
+            lines += 1
+        if lines < points:
+            raise InputError(f"{path}: PCD header declares {points} points, the file holds "
+                             f"{lines} lines of ascii data")
+    else:
+        raise InputError(f"{path}: unknown PCD DATA {' '.join(fields['DATA'])!r} (valid: "
+                         "ascii, binary, binary_compressed)")
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with open(path, "rb") as fh:
+        fh.seek(-1, 2)
+        return fh.read(1) == b"\n"

@@ -307,6 +307,11 @@ def _given(example: str, w: Path) -> None:
         _ok("capture", "runs/a", "--scene", "scenes/adult", "--pose", "0,0,0.55", "--name",
             "top")
         _ok("localize", "runs/a")
+    elif words[1] == "scan" and "--resume" in words:  # a quick RUS scan to resume (done:
+        # nothing to redo; test_scan.py kills scans mid-step and resumes them)
+        _ok("scan", words[2], "--job", "rus", "--quick", "--seed", "0")
+    elif words[1] == "batch" and words[2].startswith("recipes/"):
+        (w / "recipes").symlink_to(REPO / "recipes")
     elif words[1] == "localize" and "--input" not in words and "--capture" not in words:
         for cap in (w / words[2] / "captures").iterdir():  # a run of one capture, the top frame
             if cap.name != "top":

@@ -74,16 +74,17 @@ def check_inputs(opts: ScanOptions) -> None:
 
         load_scene(opts.scene)  # exit 2 with the reason when it is not a scene
     elif opts.phantom:
-        from surfcli.rig.sim.phantoms import PHANTOMS
+        from surfcli.rig.sim.phantoms import PHANTOM_JOB, PHANTOMS
 
         if opts.phantom not in PHANTOMS:
             raise InputError(f"unknown phantom {opts.phantom!r}",
                              hint="valid: " + ", ".join(PHANTOMS))
-        fits = opts.phantom.startswith("wound") if opts.job == "wound" else opts.phantom == "leg"
-        if not fits:
+        if PHANTOM_JOB[opts.phantom] != opts.job:
+            fit = [k for k, j in PHANTOM_JOB.items() if j == opts.job]
             raise InputError(f"phantom {opts.phantom!r} is not a {opts.job} subject",
-                             hint="--job rus scans the leg phantom (it has femoral vessels); "
-                                  "--job wound scans a wound phantom")
+                             hint=f"--job {opts.job} scans " + ", ".join(fit) +
+                                  (" (legs with femoral vessels)" if opts.job == "rus" else
+                                   " (wound phantoms)"))
     if not opts.step_m > 0:
         raise InputError(f"--step must be a positive number of metres, got {opts.step_m}")
     if opts.max_views is not None and opts.max_views < 1:

@@ -45,6 +45,12 @@ PHANTOMS: dict[str, Callable[..., Scene]] = {
     "adult-leg": make_adult_leg,
 }
 
+PHANTOM_JOB: dict[str, str | None] = {
+    "leg": "rus", "adult-leg": "rus", "cylinder": None, "wound-venous": "wound",
+    "wound-pressure": "wound", "wound-undercut": "wound"}
+"""The ``scan --job`` each phantom is a subject of: legs with femoral vessels for ``rus``,
+wounds for ``wound``; the cylinder is a primitive for the optimiser's studies only."""
+
 _PARAMS: dict[str, tuple[str, ...]] = {
     "leg": tuple(LegParams.__dataclass_fields__),
     "cylinder": tuple(p for p in inspect.signature(make_cylinder).parameters if p != "seed"),

@@ -68,3 +68,14 @@ def make_cylinder_run(root: Path, localize: bool = False) -> tuple[Path, Path]:
     if localize:
         call("localize", run)
     return scene, run
+
+
+def refused_import(r, run: Path, *words) -> None:
+    """An import refused as bad input: exit 2, one line without a traceback naming
+    ``words``, and no capture left in ``run``."""
+    assert r.code == 2, r
+    assert "Traceback" not in r.err and len(r.err.strip().splitlines()) == 1, r.err
+    for w in words:
+        assert w in r.err, (w, r.err)
+    caps = run / "captures"
+    assert not caps.exists() or not any(caps.iterdir()), list(caps.iterdir())

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import refused_import
 from surfcli.runs.frames import read_frame
 
 pytest.importorskip("rosbags")
@@ -363,13 +364,6 @@ def test_open3d_folder_round_trip(cli, sim, tmp_path):
 
 # -- bad input: one line, exit 2, nothing left behind -------------------------------------
 
-def _refused(r, run: Path, *words):
-    assert r.code == 2, r
-    assert "Traceback" not in r.err and len(r.err.strip().splitlines()) == 1, r.err
-    for w in words:
-        assert w in r.err, (w, r.err)
-    caps = run / "captures"
-    assert not caps.exists() or not any(caps.iterdir()), list(caps.iterdir())
 
 
 def test_truncated_bag(cli, sim, tmp_path):
@@ -377,34 +371,34 @@ def test_truncated_bag(cli, sim, tmp_path):
     src = write_bag(tmp_path / "s.bag", "ros1", frames, poses)
     data = src.read_bytes()
     src.write_bytes(data[:len(data) // 2])
-    _refused(cli("import", tmp_path / "run", src), tmp_path / "run", "truncated or corrupt")
+    refused_import(cli("import", tmp_path / "run", src), tmp_path / "run", "truncated or corrupt")
 
 
 def test_missing_topic_lists_the_bag_topics(cli, sim, tmp_path):
     _, frames, poses = sim
     src = write_bag(tmp_path / "s.bag", "ros1", frames, poses)
-    _refused(cli("import", tmp_path / "run", src, "--depth-topic", "/nope"), tmp_path / "run",
+    refused_import(cli("import", tmp_path / "run", src, "--depth-topic", "/nope"), tmp_path / "run",
              "/nope", "/camera/depth/image_rect_raw", "/camera/color/image_raw")
 
 
 def test_unknown_depth_encoding(cli, sim, tmp_path):
     _, frames, poses = sim
     src = write_bag(tmp_path / "s.bag", "ros1", frames, poses, depth_enc="8UC2")
-    _refused(cli("import", tmp_path / "run", src, "--pose-source", "none"), tmp_path / "run",
+    refused_import(cli("import", tmp_path / "run", src, "--pose-source", "none"), tmp_path / "run",
              "8UC2")
 
 
 def test_mismatched_image_sizes(cli, sim, tmp_path):
     _, frames, poses = sim
     src = write_bag(tmp_path / "s.bag", "ros1", frames, poses, color_size=(320, 180))
-    _refused(cli("import", tmp_path / "run", src, "--pose-source", "none"), tmp_path / "run",
+    refused_import(cli("import", tmp_path / "run", src, "--pose-source", "none"), tmp_path / "run",
              "320x180", "640x360")
 
 
 def test_tf_chain_that_does_not_connect(cli, sim, tmp_path):
     _, frames, poses = sim
     src = write_bag(tmp_path / "s.bag", "ros1", frames, poses, broken_tf=True)
-    _refused(cli("import", tmp_path / "run", src, "--base-frame", "world", "--camera-frame",
+    refused_import(cli("import", tmp_path / "run", src, "--base-frame", "world", "--camera-frame",
                  "camera_optical"), tmp_path / "run", "does not connect", "camera_mount")
 
 
@@ -412,16 +406,16 @@ def test_folders_with_missing_files(cli, sim, tmp_path):
     _, frames, poses = sim
     src = write_tum(tmp_path / "tum", frames, poses)
     next((src / "depth").iterdir()).unlink()
-    _refused(cli("import", tmp_path / "run", src), tmp_path / "run", "missing")
+    refused_import(cli("import", tmp_path / "run", src), tmp_path / "run", "missing")
     (src / "rgb.txt").unlink()
-    _refused(cli("import", tmp_path / "run", src), tmp_path / "run", "depth")
+    refused_import(cli("import", tmp_path / "run", src), tmp_path / "run", "depth")
     o3d = tmp_path / "o3d"
     (o3d / "color").mkdir(parents=True)
     (o3d / "depth").mkdir()
     from PIL import Image
     Image.fromarray(np.zeros((4, 4), np.uint16)).save(o3d / "depth/0.png")
     Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(o3d / "color/0.png")
-    _refused(cli("import", tmp_path / "run", o3d), tmp_path / "run", "intrinsic.json")
+    refused_import(cli("import", tmp_path / "run", o3d), tmp_path / "run", "intrinsic.json")
 
 
 def test_failure_half_way_leaves_no_partial_capture(cli, sim, tmp_path):
@@ -506,7 +500,7 @@ def test_cloud_folder_in_millimetres_and_a_virtual_camera(cli, sim, tmp_path):
     src = write_cloud_folder(tmp_path / "mm", frames[:2], poses[:2], scale=1000.0,
                              pose_file="json", intrinsics=False)
     run = tmp_path / "run"
-    _refused(cli("import", run, src), run, "--units")  # 300 mm read as 300 m
+    refused_import(cli("import", run, src), run, "--units")  # 300 mm read as 300 m
     r = cli("import", run, src, "--units", "mm", "--json")
     assert r.code == 0, r
     doc = json.loads(r.out)
@@ -536,7 +530,7 @@ def test_cloud_folder_malformed_poses_txt(cli, sim, tmp_path, content, words):
     src = write_cloud_folder(tmp_path / "c", frames, poses, pose_file=None)
     (src / "poses.txt").write_text(content)
     run = tmp_path / "run"
-    _refused(cli("import", run, src, "--format", "folder"), run, "poses.txt", *words)
+    refused_import(cli("import", run, src, "--format", "folder"), run, "poses.txt", *words)
 
 
 def test_cloud_folder_malformed_poses_json_and_two_pose_files(cli, sim, tmp_path):
@@ -544,13 +538,13 @@ def test_cloud_folder_malformed_poses_json_and_two_pose_files(cli, sim, tmp_path
     src = write_cloud_folder(tmp_path / "c", frames, poses, pose_file="json")
     run = tmp_path / "run"
     (src / "poses.json").write_text(json.dumps([np.eye(3).tolist()] * 3))
-    _refused(cli("import", run, src), run, "poses.json", "4x4")
+    refused_import(cli("import", run, src), run, "poses.json", "4x4")
     scaled = np.eye(4)
     scaled[0, 0] = 2.0
     (src / "poses.json").write_text(json.dumps([scaled.tolist()] * 3))
-    _refused(cli("import", run, src), run, "poses.json", "rigid")
+    refused_import(cli("import", run, src), run, "poses.json", "rigid")
     (src / "poses.json").write_text("[[1, 2")
-    _refused(cli("import", run, src), run, "poses.json", "JSON")
+    refused_import(cli("import", run, src), run, "poses.json", "JSON")
     (src / "poses.json").write_text(json.dumps(poses.tolist()))
     (src / "poses.txt").write_text("")
-    _refused(cli("import", run, src), run, "both poses.txt and poses.json")
+    refused_import(cli("import", run, src), run, "both poses.txt and poses.json")

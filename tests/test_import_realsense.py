@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import refused_import
 from surfcli.runs.frames import read_frame
 
 try:
@@ -393,13 +394,6 @@ def test_ros1_bag_of_librealsense_through_rosbags(cli, sim, tmp_path, depth_unit
 
 # -- bad input: one line, exit 2, nothing left behind -------------------------------------
 
-def _refused(r, run: Path, *words):
-    assert r.code == 2, r
-    assert "Traceback" not in r.err and len(r.err.strip().splitlines()) == 1, r.err
-    for w in words:
-        assert w in r.err, (w, r.err)
-    caps = run / "captures"
-    assert not caps.exists() or not any(caps.iterdir()), list(caps.iterdir())
 
 
 @needs_rs
@@ -411,7 +405,7 @@ def test_truncated_db3_and_bag(cli, sim, tmp_path):
                 write_ros1_bag(tmp_path / "t.bag", depths, colors, K)):
         data = src.read_bytes()
         src.write_bytes(data[:len(data) // 2])
-        _refused(cli("import", tmp_path / "run", src, "--format", "realsense"),
+        refused_import(cli("import", tmp_path / "run", src, "--format", "realsense"),
                  tmp_path / "run", str(src))
 
 
@@ -419,7 +413,7 @@ def test_truncated_db3_and_bag(cli, sim, tmp_path):
 def test_recording_without_depth(cli, sim, tmp_path):
     """A recording of a colour camera alone, by librealsense's recorder."""
     src = write_db3(tmp_path / "n.db3", None, [c for _, c, _ in sim], sim[0][2])
-    _refused(cli("import", tmp_path / "run", src, "--format", "realsense"), tmp_path / "run",
+    refused_import(cli("import", tmp_path / "run", src, "--format", "realsense"), tmp_path / "run",
              "no depth stream", "color rgb8")
 
 
@@ -429,5 +423,5 @@ def test_without_pyrealsense2_the_error_names_it_and_the_rosbag_way(cli, sim, tm
 
     src = write_ros1_bag(tmp_path / "w.bag", [d for d, _, _ in sim], None, sim[0][2])
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import raises ImportError
-    _refused(cli("import", tmp_path / "run", src), tmp_path / "run", "needs pyrealsense2",
+    refused_import(cli("import", tmp_path / "run", src), tmp_path / "run", "needs pyrealsense2",
              "--format rosbag")

@@ -108,15 +108,17 @@ def _pick(reader, given: str | None, types: tuple[str, ...], role: str, prefer: 
     return [c for c in conns if c.topic == cand[0]]
 
 
-def decode_depth(msg: Any, what: str) -> tuple[np.ndarray, float, np.ndarray | None]:
+def decode_depth(msg: Any, what: str,
+                 unit_m: float = 1e-3) -> tuple[np.ndarray, float, np.ndarray | None]:
     """(h, w) float32 metres, the source's metres per unit and, for 16-bit depth, the
-    (h, w) uint16 image in those units."""
+    (h, w) uint16 image in those units; ``unit_m`` is the metres of one 16-bit unit (ROS's
+    millimetre unless the recording says otherwise)."""
     if hasattr(msg, "encoding"):
         enc = msg.encoding.lower()
         h, w, step = int(msg.height), int(msg.width), int(msg.step)
         data = np.asarray(msg.data, dtype=np.uint8)
         if enc in ("16uc1", "mono16"):
-            dt, scale = np.dtype(">u2" if msg.is_bigendian else "<u2"), 1e-3
+            dt, scale = np.dtype(">u2" if msg.is_bigendian else "<u2"), unit_m
         elif enc == "32fc1":
             dt, scale = np.dtype(">f4" if msg.is_bigendian else "<f4"), FLOAT_DEPTH_SCALE
         else:
@@ -125,9 +127,9 @@ def decode_depth(msg: Any, what: str) -> tuple[np.ndarray, float, np.ndarray | N
         if step < w * dt.itemsize or data.size < h * step:
             raise InputError(f"{what}: depth image of {w}x{h} has {data.size} bytes, step {step}")
         img = data[:h * step].reshape(h, step)[:, :w * dt.itemsize].copy().view(dt)
-        if scale == 1e-3:
+        if dt.kind == "u":
             units = img.astype(np.uint16, copy=False)
-            return np.multiply(units, np.float32(1e-3), dtype=np.float32), scale, units
+            return np.multiply(units, np.float32(scale), dtype=np.float32), scale, units
         return np.nan_to_num(img.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0), scale, \
             None
     fmt = msg.format.lower()
@@ -149,7 +151,7 @@ def decode_depth(msg: Any, what: str) -> tuple[np.ndarray, float, np.ndarray | N
         raise InputError(f"{what}: compressed depth must be a 16-bit single-channel image, "
                          f"got {img.dtype} {img.shape}")
     units = img.astype(np.uint16)
-    return np.multiply(units, np.float32(1e-3), dtype=np.float32), 1e-3, units
+    return np.multiply(units, np.float32(unit_m), dtype=np.float32), unit_m, units
 
 
 def decode_color(msg: Any, what: str) -> np.ndarray:
@@ -428,10 +430,8 @@ class RosbagRecording(Recording):
             if not ok:
                 need_pose(self, self.pose_source)
                 return None
-            depth, scale, units = decode_depth(msg, f"{self.source}: {topic}")
-            if self.rs_depth_units is not None and units is not None:
-                scale = self.rs_depth_units
-                depth = np.multiply(units, np.float32(scale), dtype=np.float32)
+            depth, scale, units = decode_depth(msg, f"{self.source}: {topic}",
+                                               self.rs_depth_units or 1e-3)
             K, (w, h) = self._info_at(t)
             if (w, h) != (depth.shape[1], depth.shape[0]):
                 raise InputError(f"{self.source}: CameraInfo says {w}x{h} but the depth image "

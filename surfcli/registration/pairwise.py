@@ -387,14 +387,13 @@ def overlap_scores(source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
     return _score(source, target, T, distance)
 
 
-def _polish_noise(p: PreparedCloud) -> float:
-    """``validity.own_residual`` of the polish cloud (cached)."""
-    from scipy.spatial import cKDTree
-
+def _polish_noise(p: PreparedCloud, trees: _Trees) -> float:
+    """``validity.own_residual`` of the polish cloud (cached), on the pair's tree of it (the
+    one its ICP steps query)."""
     cache = p.__dict__
     if "_polish_noise" not in cache:
-        pts, nrm = _arrays(p.polish)
-        cache["_polish_noise"] = own_residual(pts, nrm, tree=cKDTree(pts))
+        pts, nrm, tree = trees.get(p.polish)
+        cache["_polish_noise"] = own_residual(pts, nrm, tree=tree)
     return cache["_polish_noise"]
 
 
@@ -410,7 +409,7 @@ def _polish(source: PreparedCloud, target: PreparedCloud, T: np.ndarray,
     the polishing."""
     if on_sample:
         a, b = source.polish, target.polish
-        own = float(np.nanmean([_polish_noise(source), _polish_noise(target)]))
+        own = float(np.nanmean([_polish_noise(source, trees), _polish_noise(target, trees)]))
     else:
         a, b = source.fine, target.fine
         own = float(np.nanmean([_own_noise(source), _own_noise(target)]))

@@ -37,7 +37,7 @@ def _worktree(commit: str, root: Path) -> Path:
     return path
 
 
-def _commands(tmp: Path) -> list[tuple[str, list[str]]]:
+def _commands() -> list[tuple[str, list[str]]]:
     cmds = [("scan rus --quick", ["scan", "{run}", "--job", "rus", "--quick", "--seed", "0"]),
             ("scan wound --quick", ["scan", "{run}", "--job", "wound", "--quick", "--seed",
                                     "0"])]
@@ -79,7 +79,7 @@ def main() -> int:
     walls: dict[tuple[str, str], list[float]] = {}
     steps: dict[tuple[str, str, str], list[float]] = {}
     try:
-        for name, args in _commands(tmp):
+        for name, args in _commands():
             for i in range(a.repeats):
                 for side in ("A", "B") if i % 2 == 0 else ("B", "A"):
                     run = tmp / f"run-{side}-{i}"
@@ -99,7 +99,7 @@ def main() -> int:
              f"{os.cpu_count()} cores", "",
              "| command or step | A (s) | B (s) | B / A | runs A | runs B |",
              "| --- | --- | --- | --- | --- | --- |"]
-    for name, _ in _commands(tmp):
+    for name, _ in _commands():
         wa, wb = walls[(name, "A")], walls[(name, "B")]
         lines.append(f"| {name} (whole command) | {med(wa):.2f} | {med(wb):.2f} | "
                      f"{med(wb) / med(wa):.3f} | {', '.join(f'{x:.1f}' for x in wa)} | "

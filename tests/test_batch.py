@@ -211,3 +211,44 @@ def test_overrides_reach_the_stage_config():
     # a cell of each kind becomes its field's type
     assert B._parse(tuple[float, ...] | None, "0,0,0.5", "c") == (0.0, 0.0, 0.5)
     assert B._parse(bool, "yes", "c") is True and B._parse(int | None, "none", "c") is None
+
+
+def test_core_sets_give_each_worker_its_own_cores_only_when_the_cluster_fills_the_machine(
+        monkeypatch):
+    from surfcli.jobs import threadcap
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    assert threadcap.core_sets(2, 2) == [[0, 1], [2, 3]]
+    assert threadcap.core_sets(4, 1) == [[0], [1], [2], [3]]
+    assert threadcap.core_sets(2, 1) is None      # 2 of 4 cores: left to the OS
+    assert threadcap.core_sets(3, 2) is None      # oversubscribed: nothing to own
+    assert threadcap.core_sets(1, 4) is None      # one worker: nothing to separate
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or
+                    not 2 <= len(os.sched_getaffinity(0)) <= 4,
+                    reason="needs 2-4 usable cores")
+def test_a_local_cluster_that_fills_the_machine_pins_every_thread_of_each_worker():
+    from surfcli.jobs.threadcap import ThreadCap, core_sets
+
+    n = len(os.sched_getaffinity(0))
+    client, cluster = B.open_client(B.BatchOptions(workers=n))
+    try:
+        client.register_plugin(ThreadCap(1, core_sets(n, 1)), name=ThreadCap.name)
+
+        def masks():
+            import threading
+
+            t = threading.Thread(target=time.sleep, args=(0.01,))  # a thread started later
+            t.start()
+            ids = os.listdir("/proc/self/task")
+            got = {frozenset(os.sched_getaffinity(int(i))) for i in ids}
+            t.join()
+            return sorted(map(sorted, got))
+
+        per_worker = list(client.run(masks).values())
+    finally:
+        client.close()
+        cluster.close()
+    assert all(len(m) == 1 and len(m[0]) == 1 for m in per_worker), per_worker
+    assert sorted(m[0][0] for m in per_worker) == sorted(os.sched_getaffinity(0))

@@ -79,3 +79,16 @@ def refused_import(r, run: Path, *words) -> None:
         assert w in r.err, (w, r.err)
     caps = run / "captures"
     assert not caps.exists() or not any(caps.iterdir()), list(caps.iterdir())
+
+
+def inverted_split(sp):
+    """The same leg split pointing the other way (knees toward the trunk): u and v negated
+    (``roi.LegSplit``), for the tests that a turned split is caught."""
+    import dataclasses
+
+    import numpy as np
+
+    return dataclasses.replace(
+        sp, u=-sp.u, v=-sp.v, split_line=np.array([-sp.split_line[0], sp.split_line[1]]),
+        slices_u=-sp.slices_u[::-1], slices_split_v=-sp.slices_split_v[::-1],
+        slices_depth=sp.slices_depth[::-1], u_bifurcation=float(-sp.slices_u[-1]))

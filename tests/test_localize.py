@@ -612,3 +612,35 @@ def test_command_refuses_degenerate_clouds(localize_cli, tmp_path, rng):
             assert "1 distinct position(s)" in r.err and f"({n_given} point(s) given)" in r.err
             assert "Traceback" not in r.err and len(r.err.strip().splitlines()) == 1
             assert not (run / "localize" / "localize.json").exists()
+
+
+def test_a_thick_body_seen_from_above_rests_on_the_support_and_a_shelf_does_not(rng):
+    """A round body 20 cm thick lying on the table (an adult thigh's size), seen from
+    straight above: only its upper half is recorded, so its lowest point is 10 cm above
+    the table, beyond the 8 cm bound, but at half its height (< 0.7): it rests on the support and
+    is the subject. A board 30-32 cm above the table beside it (a shelf) has its lowest
+    point in its upper half and is not eligible."""
+    r, length = 0.10, 0.5
+    table = rng.uniform([-0.4, -0.4], [0.4, 0.4], (40000, 2))
+    table = table[~((np.abs(table[:, 0]) < length / 2) & (np.abs(table[:, 1]) < r))]
+    table = np.column_stack([table, rng.normal(0, 0.0005, len(table))])
+    s = rng.uniform(-length / 2, length / 2, 20000)
+    phi = rng.uniform(0, np.pi, len(s))
+    body = np.column_stack([s, r * np.cos(phi), r + r * np.sin(phi)])  # its upper half
+    board = np.column_stack([rng.uniform(-0.15, 0.15, 6000), rng.uniform(0.2, 0.35, 6000),
+                             rng.uniform(0.30, 0.32, 6000)])
+    pts = np.vstack([table, body, board])
+    col = np.vstack([noisy_colors(rng, len(table), TABLE, 2.0),
+                     noisy_colors(rng, len(body), SKIN, 2.0),
+                     noisy_colors(rng, len(board), (90, 60, 30), 2.0)])
+    res = localize_cloud(Cloud(pts, col), base_T_cloud=np.eye(4))
+    chosen = res.clusters[res.subject_label]
+    assert chosen.z_range[0] == pytest.approx(r, abs=0.01)          # beyond 8 cm
+    assert chosen.extent_m == pytest.approx(length, abs=0.02)
+    assert res.sweep_length == pytest.approx(length, abs=0.03)
+    shelf = [c for c in res.clusters if c.z_range[0] > 0.25]
+    assert shelf and all(not c.eligible and c.excluded_because.startswith("not resting")
+                         for c in shelf)
+    # the absolute bound alone (the fraction at its most permissive is the bound itself)
+    with pytest.raises(NoAnswerError, match="not resting"):
+        localize_cloud(Cloud(pts, col), np.eye(4), LocalizeConfig(support_touch_fraction=0.2))

@@ -103,6 +103,26 @@ def test_clinical_region_spans_inguinal_fold_to_mid_thigh(adult):
     assert r.length_m < 0.7 * r.subject_length_m
 
 
+def test_clinical_region_refuses_a_split_turned_end_for_end(adult, monkeypatch):
+    """The same top view with the leg split turned end for end (the region would lie at the
+    knee end): the direction's evidence contradicts it and there is no clinical region, so
+    the sweep falls back to the whole subject (stages.region)."""
+    import surfcli.rus.roi as roi
+    from surfcli.errors import NoAnswerError
+
+    from conftest import inverted_split
+
+    pts = top_points(adult[0.15])
+    start = np.array([pts[:, 0].min(), 0.0, 0.19])
+    end = np.array([pts[:, 0].max(), 0.0, 0.19])
+    real = roi.find_leg_split
+    turned = lambda p, c=roi.RoiConfig(): inverted_split(real(p, c))  # noqa: E731
+
+    monkeypatch.setattr(roi, "find_leg_split", turned)
+    with pytest.raises(NoAnswerError, match="contradicted"):
+        clinical_region(pts, start, end, RegionConfig())
+
+
 def test_segment_bounds_overlap():
     assert segment_bounds(1.0, 1, 0.1) == [(0.0, 1.0)]
     b = segment_bounds(1.0, 2, 0.1)

@@ -9,6 +9,8 @@ import re
 import numpy as np
 import pytest
 
+from conftest import inverted_split
+
 from surfcli.errors import InputError, NoAnswerError
 
 
@@ -242,16 +244,6 @@ def test_direction_needs_two_pieces_of_evidence():
         check_direction(direction_evidence(pts, find_leg_split(pts)))
 
 
-def _inverted(sp):
-    """The same split pointing the other way (knees toward the trunk): u and v negated."""
-    import dataclasses
-
-    return dataclasses.replace(
-        sp, u=-sp.u, v=-sp.v, split_line=np.array([-sp.split_line[0], sp.split_line[1]]),
-        slices_u=-sp.slices_u[::-1], slices_split_v=-sp.slices_split_v[::-1],
-        slices_depth=sp.slices_depth[::-1], u_bifurcation=float(-sp.slices_u[-1]))
-
-
 def test_inverted_split_is_caught(leg_recon, monkeypatch):
     """A split turned end for end (which puts the plan on the other leg at the knee end) is
     refused by every independent piece of evidence, in the planner too."""
@@ -263,12 +255,12 @@ def test_inverted_split_is_caught(leg_recon, monkeypatch):
     S = cloud.points[subject_points(cloud.points)]
     sp = roi.find_leg_split(S)
     assert all(e.vote >= 0 for e in direction_evidence(S, sp))
-    bad = direction_evidence(S, _inverted(sp))
+    bad = direction_evidence(S, inverted_split(sp))
     assert {e.name for e in bad if e.vote < 0} >= {"trunk", "taper"}, (name, bad)
     with pytest.raises(NoAnswerError, match="contradicted"):
         check_direction(bad)
     real = roi.find_leg_split
-    monkeypatch.setattr(roi, "find_leg_split", lambda p, c=roi.RoiConfig(): _inverted(real(p, c)))
+    monkeypatch.setattr(roi, "find_leg_split", lambda p, c=roi.RoiConfig(): inverted_split(real(p, c)))
     with pytest.raises(NoAnswerError, match="trunk says the knees lie toward -u"):
         plan_probe_trajectory(cloud.points, UsplanConfig(side="left"))
 

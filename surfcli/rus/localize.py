@@ -112,7 +112,16 @@ class LocalizeConfig:
     """The subject rests on the supporting plane (§III-C: "the subject on a relatively flat
     base"): a cluster whose lowest point is higher than this above the plane is not eligible
     (background walls, shelves, a bottle's cap). The lowest point, not a percentile: seen
-    from above, most of a resting body is far above the table. None: no such test."""
+    from above, most of a resting body is far above the table. None: no such test.
+    ``support_touch_fraction`` raises the bound for tall subjects."""
+
+    support_touch_fraction: float = 0.7
+    """... or higher than this share of the cluster's own height above the plane. A body
+    resting on the plane, seen from above, shows its outline near its widest section: half
+    its height for a round or elliptic cross-section seen from far above, a little higher
+    from a camera close by (0.61 for a body 20 cm thick whose axis lies 45 cm below the
+    camera); a large adult thigh's outline lies 8-9 cm above the table. A shelf, a lamp or
+    a bottle's cap has its lowest point near its top (over 0.9 of its height)."""
 
     support_below_fraction: float = 0.2
     """A cluster with more than this share of its points below the plane (by more than twice
@@ -211,6 +220,8 @@ class LocalizeConfig:
                   (self.ransac_iterations >= 1, "ransac_iterations must be >= 1"),
                   (self.support_candidates >= 1, "support_candidates must be >= 1"),
                   (self.subject_min_extent_m >= 0, "subject_min_extent_m must be >= 0"),
+                  (0.0 < self.support_touch_fraction <= 1.0,
+                   "support_touch_fraction must be in (0, 1]"),
                   (self.subject_max_extent_m is None or
                    self.subject_max_extent_m > self.subject_min_extent_m,
                    "subject_max_extent_m must exceed subject_min_extent_m"),
@@ -572,9 +583,12 @@ def localize_cloud(cloud: Cloud | CheckedCloud, base_T_cloud: np.ndarray | None 
                     reasons[i] = "support plane"
                 elif below_frac[i] > cfg.support_below_fraction:
                     reasons[i] = "below the support"
-                elif cfg.support_touch_m is not None and low[i] > cfg.support_touch_m:
+                elif cfg.support_touch_m is not None and low[i] > max(
+                        cfg.support_touch_m, cfg.support_touch_fraction * height[i]):
                     reasons[i] = (f"not resting on the support (lowest point {low[i]:.2f} m "
-                                  f"above it > {cfg.support_touch_m:g} m)")
+                                  f"above it > {cfg.support_touch_m:g} m and > "
+                                  f"{cfg.support_touch_fraction:g} of its height "
+                                  f"{height[i]:.2f} m)")
     extent = _cluster_extents(labels, pts[:, :2], n_clusters)
     border = _border_fraction(pts_in, labels, n_clusters, cfg.border_band) \
         if _is_camera_frame(base_T_cloud) else None

@@ -11,7 +11,8 @@ thigh (§III-H), and registration needs some surface beyond it. So:
   reaches the ASIS) to mid-thigh (half way from the crotch to the legs' distal end, at
   least ``min_distal_m`` beyond the crotch: usplan's 15 cm RoI and its start), each end
   widened by ``margin_m`` for registration, clipped to the subject. The crotch and the legs'
-  end come from the subject cloud alone (``roi.find_leg_split``), never from ground truth.
+  end come from the subject cloud alone (``roi.find_leg_split``), never from ground truth;
+  the split's direction must pass ``anatomy.check_direction`` (else no region).
 - **The extent** (``choose_extent``): ``subject`` (the paper's), ``region``, or ``auto``:
   the subject when a sweep over it is reachable (so results on a body that fits do not
   change), else the region.
@@ -126,8 +127,11 @@ def clinical_region(subject_points: np.ndarray, start, end,
     Raises
     ------
     NoAnswerError
-        The legs cannot be told apart in the subject (``roi.find_leg_split``).
+        The legs cannot be told apart in the subject (``roi.find_leg_split``), or the
+        split's proximal/distal direction is contradicted or unconfirmed
+        (``anatomy.check_direction``: the region would lie at the wrong end).
     """
+    from surfcli.rus.anatomy import check_direction, direction_evidence
     from surfcli.rus.roi import find_leg_split
 
     config.check()
@@ -138,6 +142,7 @@ def clinical_region(subject_points: np.ndarray, start, end,
         raise InputError("localize's start and end coincide: no sweep line")
     d /= L
     split = find_leg_split(np.asarray(subject_points, float))
+    check_direction(direction_evidence(np.asarray(subject_points, float), split))
     crotch = split.to_cloud(np.array([split.u_bifurcation, split.split_v(split.u_bifurcation),
                                       0.0]))
     legs_end = split.to_cloud(np.array([split.u_end, split.split_v(split.u_end), 0.0]))

@@ -9,10 +9,13 @@ from the phantom's own geometry (``_truth``), not from the measurement's method:
 - opening area: the generator's (the rim polyline's area on its best-fit plane);
 - perimeter: the length of the generator's rim polyline after the same 1 mm resampling and
   Gaussian smoothing the measurement applies (the surface-nets rim zig-zags on its grid);
-- bed area: the wound mesh's area seen from a point 25 cm above the opening's centre (the
-  ray from each triangle to it unobstructed; Open3D ray casting): the part of the wound
-  surface a view through the opening can see. The whole wound area (with the
-  undermined pocket, the tunnel and overhung walls) is reported beside it;
+- bed area: the surface inside the rim seen straight along the rim plane's normal (rays cast
+  down on a 0.25 mm grid, first hits triangulated as a height field; Open3D ray casting):
+  the open cavity's floor and walls and, where a wall is undercut, the face across the
+  pocket's mouth (docs/measure.md, "What the bed area includes under a flap"). Beside it
+  (``bed_area_visible``) the wound mesh's area seen from a point 25 cm above the opening's
+  centre, and the whole wound area (with the undermined pocket, the tunnel and overhung
+  walls);
 - max depth, volume: the cavity (inside the intact body, outside the wounded one, from the
   generator's signed-distance functions) sampled on a grid in the measurement's frame
   (columns along the skin normal n): the "open" cavity is the part of each column above the
@@ -169,9 +172,54 @@ def truth(scene_dir: Path, h: float = 0.0005, dw: float = 0.00025) -> dict:
     max_depth = float(np.max(top_w - low_w))
     out.update({"volume": open_vol, "max_depth": max_depth,
                 "undermined_volume": gt["volume_m3"] - open_vol})
-    # bed area: wound triangles seen from outside along n through the opening
-    out["bed_area"] = _visible_wound_area(sc, wound, c, n)
+    # bed area: the wound surface seen from a point above the opening, and the plan-view
+    # surface (the open cavity's floor and walls seen along n)
+    out["bed_area_visible"] = _visible_wound_area(sc, wound, c, n)
+    out["bed_area"], out["bed_area_sectors"] = _plan_bed_area(sc, rim, c, n, e1, e2)
     return out
+
+
+def _plan_bed_area(sc, rim, c, n, e1, e2, h: float = 0.00025, sectors: int = 12):
+    """Area of the surface inside the rim seen straight along ``-n``: rays cast down along
+    ``-n`` on an ``h`` grid over the opening, their first hits triangulated as a height
+    field (two triangles per grid cell), the triangles whose centre lies inside the rim (in
+    the plane) summed. This is the open cavity's boundary below the opening (its floor and
+    walls; where a wall is undercut, the vertical face from the undercut's lip down to the
+    floor beneath it, across the mouth of the pocket): the surface that, with the opening,
+    closes the open cavity whose volume is ``volume``. Also the area per angular sector of
+    the opening (``sectors``, counter-clockwise from e1 about the rim's centroid)."""
+    import open3d as o3d
+    from matplotlib.path import Path as MplPath
+
+    rs = o3d.t.geometry.RaycastingScene()
+    for m in sc.meshes:
+        if m.role in ("subject", "wound"):
+            rs.add_triangles(o3d.core.Tensor(m.vertices.astype(np.float32)),
+                             o3d.core.Tensor(m.triangles.astype(np.uint32)))
+    uv = np.column_stack(((rim - c) @ e1, (rim - c) @ e2))
+    lo, hi = uv.min(axis=0) - 0.002, uv.max(axis=0) + 0.002
+    us, vs = np.arange(lo[0], hi[0], h), np.arange(lo[1], hi[1], h)
+    U, V = np.meshgrid(us, vs, indexing="ij")
+    top = float(np.max((rim - c) @ n)) + 0.02
+    start = c + U.ravel()[:, None] * e1 + V.ravel()[:, None] * e2 + top * n
+    rays = np.hstack((start, np.tile(-n, (len(start), 1)))).astype(np.float32)
+    t = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(float)
+    W = np.where(np.isfinite(t), top - t, np.nan).reshape(U.shape)
+    P = np.stack((U, V, W), axis=-1)
+    a, b, cc, d = P[:-1, :-1], P[1:, :-1], P[:-1, 1:], P[1:, 1:]
+    tris = np.concatenate([np.stack((a, b, d), axis=-2).reshape(-1, 3, 3),
+                           np.stack((a, d, cc), axis=-2).reshape(-1, 3, 3)])
+    ok = np.all(np.isfinite(tris[:, :, 2]), axis=1)
+    tris = tris[ok]
+    cen = tris[:, :, :2].mean(axis=1)
+    inside = MplPath(uv).contains_points(cen)
+    tris, cen = tris[inside], cen[inside]
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]),
+                                axis=1)
+    ang = np.mod(np.arctan2(cen[:, 1] - uv[:, 1].mean(), cen[:, 0] - uv[:, 0].mean()),
+                 2 * np.pi)
+    k = np.minimum((ang / (2 * np.pi) * sectors).astype(int), sectors - 1)
+    return float(area.sum()), np.bincount(k, weights=area, minlength=sectors).tolist()
 
 
 def _visible_wound_area(sc, wound, c, n) -> float:
@@ -246,9 +294,34 @@ def study(out: Path = OUT, sensors=("phoxi-m", "d435i")) -> list[dict]:
     return rows
 
 
+def markdown(rows: list[dict]) -> str:
+    """The study's rows as the docs/benchmarks.md "measure" table: each measure's error
+    (relative, or mm for max depth) and, after the slash, |error| / stated uncertainty."""
+    head = ("| sensor | run | opening area (projected) | bed area | perimeter | max depth | "
+            "volume | undermined (truth, share seen) | complete | s |")
+    lines = [head, "| " + " | ".join(["---"] * 10) + " |"]
+    for r in sorted(rows, key=lambda r: (r["sensor"], r["run"])):
+        cells = []
+        for k in NAMES:
+            q = r[k]
+            ratio = abs(q["error"]) / q["uncertainty"] if q["uncertainty"] > 0 else float("inf")
+            v = (f"{100 * q['relative']:+.1f} %" if TARGETS[k][0] == "rel"
+                 else f"{1000 * q['error']:+.2f} mm")
+            cells.append(f"{v} / {ratio:.2f}")
+        und = r["undermined_volume"]["truth"]
+        seen = r["undermined_seen_share"]
+        cells.append("none" if und <= 1e-9 else
+                     f"{und * 1e6:.1f} ml, seen {100 * (seen or 0):.2f} %")
+        cells.append("yes" if r["complete"] else "no")
+        cells.append(f"{r['seconds']:.1f}")
+        lines.append(f"| {r['sensor']} | {r['run']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def compare_study(out: Path = OUT) -> dict:
     """--compare: the repeat recording with a rigid motion applied to it, and the smaller
     wound."""
+    from surfcli.measure.colour_reg import register_recording
     from surfcli.runs.clouds import Cloud, read_cloud, write_cloud
     from surfcli.runs.rundir import RunDir
     from surfcli.stages import measure
@@ -257,10 +330,13 @@ def compare_study(out: Path = OUT) -> dict:
     rep = out / "wound-pressure-s0-phoxi-m-n7"
     moved = out / "wound-pressure-s0-phoxi-m-n7-moved"
     c = read_cloud(rep / "nbv" / "final.ply")
+    # the repeat's colours registered from its own views, as measuring its run does (the
+    # moved cloud is an --input, which has no views)
+    cols, _ = register_recording(RunDir(rep), c.points, c.colors)
     ang = np.radians(25.0)                   # the patient turned 25 deg and moved 6 cm
     R = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
     moved_ply = out / "wound-pressure-s0-phoxi-m-n7-moved.ply"
-    write_cloud(moved_ply, Cloud(c.points @ R.T + [0.06, -0.03, 0.01], c.colors))
+    write_cloud(moved_ply, Cloud(c.points @ R.T + [0.06, -0.03, 0.01], cols))
     measure.run(RunDir(a), measure.Config(figure=False))
     measure.run(RunDir(moved), measure.Config(input=str(moved_ply), figure=False))
     r1 = measure.run(RunDir(moved), measure.Config(compare=(str(a), str(moved)))).body
@@ -296,7 +372,7 @@ def run() -> list[dict]:
 
 if __name__ == "__main__" and "--study" in sys.argv:
     sens = ("phoxi-m",) if "--phoxi" in sys.argv else ("phoxi-m", "d435i")
-    study(sensors=sens)
+    print(markdown(study(sensors=sens)))
 if __name__ == "__main__" and "--compare" in sys.argv:
     print(json.dumps(compare_study(), indent=1, default=str))
 if __name__ == "__main__" and "--case" in sys.argv:

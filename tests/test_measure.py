@@ -380,3 +380,31 @@ def test_occluded_part_of_the_bed_at_the_rim_stays_inside_it():
     m = measure_wound(pts[~skin_gap], col[~skin_gap])
     assert m.measures["opening_area_projected"]["value"] == pytest.approx(
         truth["opening_area"], rel=0.015)
+
+
+def test_undercut_pit_bed_area_spans_the_mouth_and_says_it_was_not_seen():
+    """A cylindrical pit whose wall is undercut below a 2 mm lip all round (a flap over a
+    pocket no view sees into): the recording has the skin, the lip's face and the floor
+    inside the opening. The bed area is the surface seen along the normal: the floor and
+    the face from the lip down to the floor, as the plain pit's (pi a^2 + 2 pi a h); the
+    face below the lip was not recorded, less the 2-spacing reach of the recorded lip and
+    floor (2 pi a (h - t - 4 spacings)), and is outside the seen share."""
+    a, h, t = 0.015, 0.008, 0.002
+    x, y = _grid()
+    r = np.hypot(x, y)
+    z = np.where(r < a, -h, 0.0)
+    n_t, n_z = int(2 * np.pi * a / STEP), int(t / STEP)
+    tt, zz = np.meshgrid(np.linspace(0, 2 * np.pi, n_t, endpoint=False),
+                         np.linspace(-t, 0, n_z, endpoint=False)[1:], indexing="ij")
+    lip = np.column_stack((a * np.cos(tt.ravel()), a * np.sin(tt.ravel()), zz.ravel()))
+    pts = np.vstack((np.column_stack((x, y, z)), lip))
+    col = np.vstack((np.where((r < a)[:, None], RED, SKIN),
+                     np.tile(RED, (len(lip), 1)))).astype(np.uint8)
+    m = measure_wound(pts, col)
+    q = m.measures["bed_area"]
+    truth = np.pi * a * a + 2 * np.pi * a * h
+    assert q["value"] == pytest.approx(truth, rel=0.02)
+    bridged = 2 * np.pi * a * (h - t - 4 * STEP)
+    assert q["bridged_m2"] == pytest.approx(bridged, rel=0.15)
+    assert q["seen_fraction"] == pytest.approx(1 - q["bridged_m2"] / q["value"], abs=1e-6)
+    assert q["uncertainty"] >= q["bridged_m2"]

@@ -28,9 +28,14 @@ AXIS = FloatTuple((3,), "X,Y,Z")
 @field_option(MeasureConfig, "ring_outer_mm", "--ring-outer-mm", type=float)
 @field_option(MeasureConfig, "pixel_mm", "--pixel-mm", type=float)
 @click.option("--no-figure", is_flag=True, help="Do not draw measure/measure.png.")
+@click.option("--no-colour-registration", is_flag=True,
+              help="Keep the NBV recording's fused colours (default: re-colour it from its "
+                   "views with the colour camera's registration offset estimated from the "
+                   "views' agreement).")
 @json_option
 def measure(runs, compare, input, units, rim, rim_file, mask_attribute, body_axis, scene,
-            ring_inner_mm, ring_outer_mm, pixel_mm, no_figure, as_json) -> None:
+            ring_inner_mm, ring_outer_mm, pixel_mm, no_figure, no_colour_registration,
+            as_json) -> None:
     """Measure the recorded wound of RUN: rim, perimeter, opening and bed area, length and
     width, maximum and mean depth below the interpolated skin, volume, undermining, tissue
     colour shares, each with its uncertainty and the share of it that was seen.
@@ -53,7 +58,8 @@ def measure(runs, compare, input, units, rim, rim_file, mask_attribute, body_axi
         raise InputError("give one RUN, or --compare RUN_A RUN_B")
     cfg = Config(input=input, units=units, rim=rim, rim_file=rim_file,
                  mask_attribute=mask_attribute, body_axis=body_axis, scene=scene,
-                 figure=not no_figure, compare=tuple(runs) if compare else None,
+                 figure=not no_figure, colour_registration=not no_colour_registration,
+                 compare=tuple(runs) if compare else None,
                  measure=MeasureConfig(ring_inner_mm=ring_inner_mm,
                                        ring_outer_mm=ring_outer_mm, pixel_mm=pixel_mm))
     result = stage.run(RunDir(runs[-1]), cfg)

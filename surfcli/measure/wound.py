@@ -415,9 +415,12 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
                            "surface)"),
         "opening_area_projected": _m(opening_proj, "m2", u_open, rim_seen,
                                      "area enclosed by the rim projected on its best-fit plane"),
-        "bed_area": _m(bed_area, "m2", u_bed, seen_bed_area,
-                       "area of the recorded wound surface inside the rim, seen along the "
-                       "skin normal (walls included)"),
+        "bed_area": {**_m(bed_area, "m2", u_bed, seen_bed_area,
+                          "area of the wound surface inside the rim seen along the skin "
+                          "normal: floor and walls, and across an undercut wall's mouth "
+                          "the face from its lip down to the floor (the surface that closes "
+                          "the volume)"),
+                     "bridged_m2": float(bed_gap)},
         "length": _m(length, "m", 3 * dr + float(e_rim.max()), rim_seen,
                      "longest extent of the rim" + (" along the body axis" if axis_used
                                                     else " (the body axis is unknown)")),
@@ -621,12 +624,25 @@ def _bed_area(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> float:
     plan = 0.5 * np.abs((tp[:, 1, 0] - tp[:, 0, 0]) * (tp[:, 2, 1] - tp[:, 0, 1])
                         - (tp[:, 1, 1] - tp[:, 0, 1]) * (tp[:, 2, 0] - tp[:, 0, 0]))
     scale = A_plan / max(plan.sum(), 1e-12)
-    # a triangle whose centre lies farther than two spacings from every recorded point
-    # spans surface nothing was recorded on (an unseen wall); a seen wall's points lie
-    # along its triangles (only their tops are vertices)
-    d, _ = cKDTree(uvh).query(t.mean(axis=1), workers=-1)
-    gap = d > 2 * spacing
-    return float(area.sum() * scale), float(area[gap].sum() * scale)
+    # surface farther than two spacings from every recorded point was not recorded (an
+    # unseen wall, the mouth of an undercut); a seen wall's points lie along its triangles
+    # (only their tops are vertices). The unrecorded share of a triangle is that of its
+    # centre, or for a triangle longer than two spacings (one that spans from a lip to
+    # the floor below it, partly along the recorded lip) that of 12 points of the
+    # barycentric lattice of step 1/4 on it
+    tree = cKDTree(uvh)
+    d, _ = tree.query(t.mean(axis=1), workers=-1)
+    gap = (d > 2 * spacing).astype(float)
+    edge = np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2).max(axis=1)
+    long = edge > 2 * spacing
+    if long.any():
+        ij = [(i, j) for i in range(5) for j in range(5 - i)]
+        W = np.array([(i / 4, j / 4, 1 - (i + j) / 4) for i, j in ij
+                      if max(i, j, 4 - i - j) < 4])                  # the 12 non-vertices
+        S = np.einsum("wk,nkd->nwd", W, t[long])
+        ds, _ = tree.query(S.reshape(-1, 3), workers=-1)
+        gap[long] = np.mean(ds.reshape(len(S), -1) > 2 * spacing, axis=1)
+    return float(area.sum() * scale), float((area * gap).sum() * scale)
 
 
 def _skin_on_region(skin, grid, region) -> np.ndarray:

@@ -49,6 +49,10 @@ class Config:
     compare: tuple[str, str] | None = None
     """Two run directories (first visit, second visit) whose measure.json to compare;
     compare.json and difference.ply go to the second's measure/."""
+    colour_registration: bool = True
+    """On the run's own NBV recording (no --input), estimate the colour camera's
+    registration offset from the recorded views' agreement and re-colour the recording with
+    it before the rim is found by colour (``surfcli.measure.colour_reg``)."""
     measure: MeasureConfig = field(default_factory=MeasureConfig)
     """The method's settings (skin model, rim smoothing, colour thresholds)."""
 
@@ -103,6 +107,11 @@ def run(run, config: Config) -> StageResult:
         raise InputError(f"{path}: no colours, so the rim cannot be found by colour",
                          hint="give --rim-file or a mask attribute")
     axis = None if config.body_axis is None else np.asarray(config.body_axis, float)
+    registration = None
+    if config.input is None and source == "colour" and config.colour_registration:
+        from surfcli.measure.colour_reg import register_recording
+
+        colors, registration = register_recording(run, points, colors, cfg.seed)
     run.ensure()
     files = []
     with run.record("measure", _config_dict(config), seed=cfg.seed) as r:
@@ -119,6 +128,8 @@ def run(run, config: Config) -> StageResult:
                 "rim": {"source": m.rim_source, "points": int(len(m.rim_xyz)),
                         "file": layout.MEASURE_RIM},
                 **{k: v for k, v in m.body().items() if k not in ("complete", "missing")}}
+        if registration is not None:
+            body["colour_registration"] = registration.to_dict()
         if config.scene:
             body["ground_truth"] = _ground_truth(config.scene, m.measures)
         out = write_json(run.path(layout.MEASURE_JSON), "measure", 1, body)

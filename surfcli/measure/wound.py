@@ -274,23 +274,33 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
         iu, iv, inside = grid.pixel_of(wuv[:, :2])
         votes = np.bincount(lab[iu[inside], iv[inside]], minlength=nlab + 1)
         votes[0] = 0
-        region = lab == votes.argmax()
+        region0 = lab == votes.argmax()
         r_close = max(1, int(round(cfg.close_mm / 1000 / px)))
-        region = ndimage.binary_closing(region, structure=_disk(r_close))
-        occluded = _occluded_next_to(region, grid.seen, np.pi * (2 * spacing / px) ** 2)
-        region = ndimage.binary_fill_holes(region | occluded)
+        step = min(px, 0.5e-3)
+
+        def closed_region(r):
+            reg = ndimage.binary_closing(region0, structure=_disk(r))
+            occ = _occluded_next_to(reg, grid.seen, np.pi * (2 * spacing / px) ** 2)
+            return ndimage.binary_fill_holes(reg | occ)
+
+        region = closed_region(r_close)
         contour = rimlib.mask_contour(region, u, v)
         if len(contour) < 8:
             raise NoAnswerError("rim not found: the wound region has no closed boundary")
-        step = min(px, 0.5e-3)
         rim_uv = rimlib.resample_closed(contour, step)
         if source == "colour" and grid.values is not None and cfg.rim_half_way:
             rim_uv = _refine_rim(rim_uv, grid, region, step, cfg)
         rim_uv_rough = rimlib.smooth_closed(rim_uv, 0.5e-3 / step)
         rim_uv = rimlib.smooth_closed(rim_uv, cfg.rim_smoothing_mm / 1000 / step)
+        # the rim with notches up to twice as wide bridged: where the wound's colour class
+        # is borderline (a shaded wall), whether a notch is the wound's edge is uncertain
+        wide = rimlib.mask_contour(closed_region(2 * r_close), u, v)
+        rim_uv_wide = (rimlib.smooth_closed(rimlib.resample_closed(wide, step),
+                                            cfg.rim_smoothing_mm / 1000 / step)
+                       if len(wide) >= 8 else rim_uv)
     else:
         rim_uv = rimlib.resample_closed(frame.to_uvh(rim)[:, :2], min(px, 0.5e-3))
-        rim_uv_rough = rim_uv
+        rim_uv_rough = rim_uv_wide = rim_uv
     mask = rimlib.rasterize(rim_uv, u, v)
     if mask.sum() < 16:
         raise NoAnswerError("rim not found: the rim encloses almost nothing "
@@ -340,6 +350,9 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     perimeter = rimlib.closed_length(rim_xyz)
     rough_perimeter = rimlib.closed_length(frame.to_xyz(np.column_stack(
         (rim_uv_rough, skin(rim_uv_rough)))))
+    wide_perimeter = rimlib.closed_length(frame.to_xyz(np.column_stack(
+        (rim_uv_wide, skin(rim_uv_wide)))))
+    wide_area = rimlib.polygon_area(rim_uv_wide)
     length, width, axis_used = _length_width(rim_xyz, vt, body_axis)
 
     # rim seen: share of rim samples on seen pixels
@@ -396,8 +409,9 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
               if rim is None else 0.0)   # both smoothed from one resampling: same samples
     dr = max(cfg.rim_sigma_spacing * max(spacing, px), 2.0 * jitter)
     unseen = 1.0 - seen_bed
-    u_perim = 2 * np.pi * dr + 1.5 * abs(rough_perimeter - perimeter)
-    u_open = perimeter * dr + rim_strip
+    u_perim = (2 * np.pi * dr + 1.5 * abs(rough_perimeter - perimeter)
+               + abs(wide_perimeter - perimeter))
+    u_open = perimeter * dr + rim_strip + abs(wide_area - A_poly)
     u_bed = ((perimeter * dr + rim_strip) * max(1.0, bed_area / max(opening_area, 1e-12))
              + bed_gap
              + unseen * bed_area)
@@ -462,6 +476,11 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     if rim_seen < 0.98:
         missing.append(f"{100 * (1 - rim_seen):.1f} % of the rim lies where nothing was "
                        "recorded")
+    if bed_area > 0 and bed_gap > 0.02 * bed_area:
+        notes.append(f"{bed_gap * 1e4:.1f} cm^2 of the bed area ({100 * bed_gap / bed_area:.0f} "
+                     "%) spans surface no view recorded (a wall seen by no view, or the mouth "
+                     "of an undermined pocket under its flap): its area is the plan view's "
+                     "span across it, and it is outside the bed's seen share")
     if und_area > 0:
         notes.append(f"wound surface seen under the skin beyond the rim over "
                      f"{und_area * 1e4:.2f} cm^2, up to {und_ext * 1000:.1f} mm from the rim "

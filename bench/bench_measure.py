@@ -310,7 +310,7 @@ def markdown(rows: list[dict]) -> str:
             cells.append(f"{v} / {ratio:.2f}")
         und = r["undermined_volume"]["truth"]
         seen = r["undermined_seen_share"]
-        cells.append("none" if und <= 1e-9 else
+        cells.append("none" if und < 5e-8 else
                      f"{und * 1e6:.1f} ml, seen {100 * (seen or 0):.2f} %")
         cells.append("yes" if r["complete"] else "no")
         cells.append(f"{r['seconds']:.1f}")

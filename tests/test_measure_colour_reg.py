@@ -6,7 +6,6 @@ edge where the fused colours' rim lies inside it."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from surfcli.measure import colour_reg as cr
 from surfcli.measure.wound import measure_wound
@@ -50,8 +49,7 @@ def _render(T, offset, w=360, h=360, f=900.0):
     disc = b * b - dd * (oc @ oc - R * R)
     t2 = (-b + np.sqrt(np.maximum(disc, 0))) / dd
     t = np.where(inside, t2, t)
-    p = o + t[..., None] * d
-    z_cam = t * np.einsum("ijk,k->ij", d, T[:3, 2]) / 1.0
+    z_cam = t * np.einsum("ijk,k->ij", d, T[:3, 2])       # depth along the optical axis
     col = np.where(inside[..., None], RED, SKIN).astype(np.uint8)
     dx, dy = offset
     depth = z_cam[pad:pad + h, pad:pad + w]

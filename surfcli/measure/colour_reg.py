@@ -99,40 +99,55 @@ def estimate_offset(points: np.ndarray, views: list[View], search: int = 4,
                     sample: int = 60000, seed: int = 0) -> tuple[Registration, list]:
     """The colour registration offset of ``views`` on ``points`` (k, 3), base frame.
 
-    Returns the ``Registration`` and the per-view projections (for ``recolour``). The
+    Returns the ``Registration`` and the per-view projections of the points projected. The
     disagreement is evaluated on a seeded sample of at most ``sample`` of the points seen
-    in two views or more. The offset is applied (``applied``) when it lowers the
-    disagreement by at least ``min_gain`` (a share of the unshifted disagreement) on at
-    least ``min_points`` such points; else the offset is (0, 0). The default, a half: the
+    in two views or more, drawn from at most ``4 sample`` points projected. The offset is
+    applied (``applied``) when it lowers the disagreement by at least ``min_gain`` (a share
+    of the unshifted disagreement) on at least ``min_points`` such points; else the offset
+    is (0, 0). The default, a half: the
     re-coloured recording is fused from the stored frames, whose JPEG colour keeps chroma
     at half resolution (4:2:0), a blur that a raw fused colour does not have; the offset is
     corrected when its own blur (the disagreement it removes) is the larger part of the
     views' disagreement, not where the views agree anyway (views from nearly one
     direction, on which the offset is one sideways shift of the colour).
     """
+    rng = np.random.default_rng(seed)
+    if len(points) > 4 * sample:      # project a seeded subset: most points are seen twice
+        points = points[np.sort(rng.choice(len(points), 4 * sample, replace=False))]
     proj = [_project(points, v, tol) for v in views]
     seen = np.sum([ok for _, _, ok in proj], axis=0) if proj else np.zeros(len(points))
     multi = seen >= 2
     n_multi = int(multi.sum())
     if n_multi > sample:
-        keep = np.random.default_rng(seed).choice(np.flatnonzero(multi), sample, replace=False)
+        keep = rng.choice(np.flatnonzero(multi), sample, replace=False)
         multi = np.zeros(len(points), bool)
         multi[keep] = True
     if len(views) < 2 or n_multi < min_points:
         return Registration((0, 0), float("nan"), float("nan"), n_multi, len(views),
                             False), proj
     n_eval = int(multi.sum())
+    # per view: its chromaticity image padded by ``search`` (a shifted pixel stays inside),
+    # flattened per channel, and the flat index of each evaluated point's pixel in it
+    per_view = []
+    for view, (iu, iv, ok) in zip(views, proj):
+        okm = ok[multi]
+        ch = np.pad(_chroma(view.color), ((search, search), (search, search), (0, 0)),
+                    mode="edge")
+        wp = ch.shape[1]
+        base = (iv[multi][okm] + search) * wp + iu[multi][okm] + search
+        per_view.append((np.flatnonzero(okm), base, wp, ch[..., 0].ravel(), ch[..., 1].ravel()))
 
     def disagreement(dx, dy):
         s = np.zeros((n_eval, 2))
         s2 = np.zeros(n_eval)
         cnt = np.zeros(n_eval)
-        for view, (iu, iv, ok) in zip(views, proj):
-            okm = ok[multi]
-            ch = _chroma(_sample(view, iu[multi][okm], iv[multi][okm], dx, dy))
-            s[okm] += ch
-            s2[okm] += np.sum(ch.astype(np.float64) ** 2, axis=1)
-            cnt[okm] += 1
+        for pos, base, wp, c0, c1 in per_view:
+            k = base - dy * wp - dx
+            a0, a1 = c0[k].astype(np.float64), c1[k].astype(np.float64)
+            s[pos, 0] += a0
+            s[pos, 1] += a1
+            s2[pos] += a0 * a0 + a1 * a1
+            cnt[pos] += 1
         var = s2 / cnt - np.sum((s / cnt[:, None]) ** 2, axis=1)
         return float(np.mean(var))
 

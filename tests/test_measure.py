@@ -408,3 +408,22 @@ def test_undercut_pit_bed_area_spans_the_mouth_and_says_it_was_not_seen():
     assert q["bridged_m2"] == pytest.approx(bridged, rel=0.15)
     assert q["seen_fraction"] == pytest.approx(1 - q["bridged_m2"] / q["value"], abs=1e-6)
     assert q["uncertainty"] >= q["bridged_m2"]
+
+
+def test_unclassified_notch_at_the_rim_is_in_the_uncertainty():
+    """An 8 mm wide, 8 mm deep notch of the cap's bed at its rim whose colour falls in no
+    tissue class (a shaded wall): wider than the 3 mm closing bridges, so the rim runs round
+    it; the rim found with twice the closing bridges it, and the perimeter's and opening
+    area's uncertainties cover what the notch changes (about +2 x 8 mm and -0.64 cm^2)."""
+    pts, col, truth = cap_cloud()
+    x, y = pts[:, 0], pts[:, 1]
+    r = np.hypot(x, y)
+    notch = (np.abs(y) < 0.004) & (x > 0) & (r > 0.012) & (r < 0.02)
+    col[notch] = SKIN
+    m = measure_wound(pts, col)
+    q = m.measures
+    err_p = q["perimeter"]["value"] - truth["perimeter"]
+    err_a = q["opening_area_projected"]["value"] - truth["opening_area"]
+    assert err_p > 0.006 and err_a < -0.4e-4       # the rim runs round the notch
+    assert abs(err_p) <= q["perimeter"]["uncertainty"]
+    assert abs(err_a) <= q["opening_area_projected"]["uncertainty"]

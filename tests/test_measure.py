@@ -380,3 +380,50 @@ def test_occluded_part_of_the_bed_at_the_rim_stays_inside_it():
     m = measure_wound(pts[~skin_gap], col[~skin_gap])
     assert m.measures["opening_area_projected"]["value"] == pytest.approx(
         truth["opening_area"], rel=0.015)
+
+
+def test_undercut_pit_bed_area_spans_the_mouth_and_says_it_was_not_seen():
+    """A cylindrical pit whose wall is undercut below a 2 mm lip all round (a flap over a
+    pocket no view sees into): the recording has the skin, the lip's face and the floor
+    inside the opening. The bed area is the surface seen along the normal: the floor and
+    the face from the lip down to the floor, as the plain pit's (pi a^2 + 2 pi a h); the
+    face below the lip was not recorded, less the 2-spacing reach of the recorded lip and
+    floor (2 pi a (h - t - 4 spacings)), and is outside the seen share."""
+    a, h, t = 0.015, 0.008, 0.002
+    x, y = _grid()
+    r = np.hypot(x, y)
+    z = np.where(r < a, -h, 0.0)
+    n_t, n_z = int(2 * np.pi * a / STEP), int(t / STEP)
+    tt, zz = np.meshgrid(np.linspace(0, 2 * np.pi, n_t, endpoint=False),
+                         np.linspace(-t, 0, n_z, endpoint=False)[1:], indexing="ij")
+    lip = np.column_stack((a * np.cos(tt.ravel()), a * np.sin(tt.ravel()), zz.ravel()))
+    pts = np.vstack((np.column_stack((x, y, z)), lip))
+    col = np.vstack((np.where((r < a)[:, None], RED, SKIN),
+                     np.tile(RED, (len(lip), 1)))).astype(np.uint8)
+    m = measure_wound(pts, col)
+    q = m.measures["bed_area"]
+    truth = np.pi * a * a + 2 * np.pi * a * h
+    assert q["value"] == pytest.approx(truth, rel=0.02)
+    bridged = 2 * np.pi * a * (h - t - 4 * STEP)
+    assert q["bridged_m2"] == pytest.approx(bridged, rel=0.15)
+    assert q["seen_fraction"] == pytest.approx(1 - q["bridged_m2"] / q["value"], abs=1e-6)
+    assert q["uncertainty"] >= q["bridged_m2"]
+
+
+def test_unclassified_notch_at_the_rim_is_in_the_uncertainty():
+    """An 8 mm wide, 8 mm deep notch of the cap's bed at its rim whose colour falls in no
+    tissue class (a shaded wall): wider than the 3 mm closing bridges, so the rim runs round
+    it; the rim found with twice the closing bridges it, and the perimeter's and opening
+    area's uncertainties cover what the notch changes (about +2 x 8 mm and -0.64 cm^2)."""
+    pts, col, truth = cap_cloud()
+    x, y = pts[:, 0], pts[:, 1]
+    r = np.hypot(x, y)
+    notch = (np.abs(y) < 0.004) & (x > 0) & (r > 0.012) & (r < 0.02)
+    col[notch] = SKIN
+    m = measure_wound(pts, col)
+    q = m.measures
+    err_p = q["perimeter"]["value"] - truth["perimeter"]
+    err_a = q["opening_area_projected"]["value"] - truth["opening_area"]
+    assert err_p > 0.006 and err_a < -0.4e-4       # the rim runs round the notch
+    assert abs(err_p) <= q["perimeter"]["uncertainty"]
+    assert abs(err_a) <= q["opening_area_projected"]["uncertainty"]

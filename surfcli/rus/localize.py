@@ -760,7 +760,7 @@ def _split_support(labels, n_clusters, pts, knn, plane, cfg):
     cand = np.isin(labels, targets) & raised
     idx = np.flatnonzero(cand)
     nb = knn.index[idx, :min(cfg.neighbours, knn.k)]
-    d2 = knn.sqdist[idx, :min(cfg.neighbours, knn.k)]
+    d2 = knn.sqdist[idx, :min(cfg.neighbours, knn.k)].astype(np.float64)
     same = (labels[nb] == labels[idx, None]) & cand[nb] & (d2 <= (2.0 * cfg.voxel_m) ** 2)
     local = np.full(len(pts), -1, np.int64)
     local[idx] = np.arange(len(idx))

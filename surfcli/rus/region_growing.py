@@ -63,8 +63,9 @@ class KnnGraph:
     ----------
     index : (n, k) int32 or int64
         Neighbour indices, nearest first.
-    sqdist : (n, k) float64
-        Squared distances (m²), non-decreasing along each row.
+    sqdist : (n, k) float32
+        Squared distances (m²) as FLANN computes them (float32), non-decreasing along
+        each row.
     """
 
     index: np.ndarray
@@ -110,37 +111,12 @@ def knn_graph(points: np.ndarray, k: int, backend: str = "grid",
 
     if backend == "grid" and not jit.HAVE_NUMBA:
         backend = "open3d"
-    # The kd-tree backends rank by their own float32 distance, which may differ from FLANN's
-    # in the last bit: a margin of 16 extra neighbours is re-ranked by FLANN's distance. The
-    # grid ranks by FLANN's distance itself and needs one more column only, to see a tie
-    # that straddles the k-th place.
-    margin = 1 if backend == "grid" else 16
-    kk = min(n, k + margin)
+    cuts = None if exact_cuts is None else \
+        sorted({int(c) for c in exact_cuts if 0 < int(c) < k} | {k})
     if backend == "grid":
-        idx, d2 = _grid_knn(p32, kk)
-        backend = "scipy"  # wider searches below (scipy is imported anyway; Open3D is not)
+        idx, d2 = _grid_knn_graph(p32, k, cuts)
     else:
-        idx = _knn_search(p32, kk, backend)
-        if jit.HAVE_NUMBA:
-            idx, d2 = jit.rank_by_flann_distance(p32, idx)
-        else:
-            idx, d2 = _rank_by_flann_distance(p32, idx)
-    # A plateau of equal distances may reach beyond the margin: search those rows wider.
-    while kk < n:
-        wide = np.flatnonzero(d2[:, kk - 1] <= d2[:, k - 1])
-        if wide.size == 0:
-            break
-        kk = min(n, 2 * kk)
-        idx_w, d2_w = _rank_by_flann_distance(p32, _knn_search(p32, kk, backend, rows=wide),
-                                              rows=wide)
-        idx = np.concatenate([idx, np.zeros((n, kk - idx.shape[1]), idx.dtype)], axis=1)
-        d2 = np.concatenate([d2, np.full((n, kk - d2.shape[1]), np.inf, np.float32)], axis=1)
-        idx[wide], d2[wide] = idx_w, d2_w
-    if exact_cuts is not None:
-        cuts = sorted({int(c) for c in exact_cuts if 0 < int(c) < k} | {k})
-        _flann_tie_order(p32, idx, d2, [c for c in cuts if c < idx.shape[1]])
-    idx = np.ascontiguousarray(idx[:, :k])
-    d2 = d2[:, :k].astype(np.float64)
+        idx, d2 = _kdtree_knn_graph(p32, k, backend, cuts)
     # the query point is its own nearest neighbour; put it first where a duplicate
     # position made the search list another point at distance 0 before it
     own = idx[:, 0] != np.arange(n)
@@ -154,19 +130,100 @@ def knn_graph(points: np.ndarray, k: int, backend: str = "grid",
     return KnnGraph(idx, d2)
 
 
+def _grid_knn_graph(p32: np.ndarray, k: int, cuts: list[int] | None):
+    """:func:`knn_graph` by the grid search: (index (n, k) int64, sqdist (n, k) float32).
+
+    The grid ranks by FLANN's distance itself (equal distances in index order) and also
+    finds the (k + 1)-th distance, to see a tie that straddles the k-th place: those rows
+    are searched again wider (:func:`_wide_rows`). FLANN's order is then given to the ties
+    that straddle a cut."""
+    n = len(p32)
+    if k + 1 >= n:  # the whole cloud is every list: no place beyond the k-th to search
+        idx, d2, _ = _grid_knn(p32, n)
+        if cuts is not None:
+            _flann_tie_order(p32, idx, d2, [c for c in cuts if c < n])
+        return np.ascontiguousarray(idx[:, :k]), np.ascontiguousarray(d2[:, :k])
+    idx, d2, tail = _grid_knn(p32, k)
+    wide = np.flatnonzero(tail == d2[:, k - 1])
+    tree = None
+    if cuts is not None:
+        tree = _flann_tie_order(p32, idx, d2, [c for c in cuts if c < k], skip=wide)
+    if wide.size:
+        w_i, w_d = _wide_rows(p32, wide, k, cuts, tree)
+        idx[wide], d2[wide] = w_i, w_d
+    return idx, d2
+
+
+def _wide_rows(p32, rows, k, cuts, tree=None):
+    """The first k neighbours of ``rows``, whose distance plateau reaches past the k-th
+    place, from a kd-tree search wide enough to hold the whole plateau, ranked by FLANN's
+    distance (stable: equal distances in the kd-tree's order) and with FLANN's tie order
+    at the cuts; (index, sqdist) of shape (len(rows), k)."""
+    n = len(p32)
+    kk = min(n, 2 * (k + 1))
+    idx, d2 = _rank_by_flann_distance(p32, _knn_search(p32, kk, "scipy", rows=rows),
+                                      rows=rows)
+    while kk < n:
+        w = np.flatnonzero(d2[:, kk - 1] <= d2[:, k - 1])
+        if w.size == 0:
+            break
+        kk = min(n, 2 * kk)
+        idx_w, d2_w = _rank_by_flann_distance(
+            p32, _knn_search(p32, kk, "scipy", rows=rows[w]), rows=rows[w])
+        m = len(rows)
+        idx = np.concatenate([idx, np.zeros((m, kk - idx.shape[1]), idx.dtype)], axis=1)
+        d2 = np.concatenate([d2, np.full((m, kk - d2.shape[1]), np.inf, np.float32)], axis=1)
+        idx[w], d2[w] = idx_w, d2_w
+    if cuts is not None:
+        _flann_tie_order(p32, idx, d2, [c for c in cuts if c < idx.shape[1]], qrows=rows,
+                         tree=tree)
+    return idx[:, :k], d2[:, :k]
+
+
+def _kdtree_knn_graph(p32: np.ndarray, k: int, backend: str, cuts: list[int] | None):
+    """:func:`knn_graph` by a kd-tree (``"open3d"`` or ``"scipy"``): the tree ranks by its
+    own float32 distance, which may differ from FLANN's in the last bit, so a margin of 16
+    extra neighbours is re-ranked by FLANN's distance; (index, sqdist) as
+    :func:`_grid_knn_graph`."""
+    from surfcli.rus import region_growing_jit as jit
+
+    n = len(p32)
+    kk = min(n, k + 16)
+    idx = _knn_search(p32, kk, backend)
+    if jit.HAVE_NUMBA:
+        idx, d2 = jit.rank_by_flann_distance(p32, idx)
+    else:
+        idx, d2 = _rank_by_flann_distance(p32, idx)
+    # A plateau of equal distances may reach beyond the margin: search those rows wider.
+    while kk < n:
+        wide = np.flatnonzero(d2[:, kk - 1] <= d2[:, k - 1])
+        if wide.size == 0:
+            break
+        kk = min(n, 2 * kk)
+        idx_w, d2_w = _rank_by_flann_distance(p32, _knn_search(p32, kk, backend, rows=wide),
+                                              rows=wide)
+        idx = np.concatenate([idx, np.zeros((n, kk - idx.shape[1]), idx.dtype)], axis=1)
+        d2 = np.concatenate([d2, np.full((n, kk - d2.shape[1]), np.inf, np.float32)], axis=1)
+        idx[wide], d2[wide] = idx_w, d2_w
+    if cuts is not None:
+        _flann_tie_order(p32, idx, d2, [c for c in cuts if c < idx.shape[1]])
+    return np.ascontiguousarray(idx[:, :k]), np.ascontiguousarray(d2[:, :k])
+
+
 _GRID_SAMPLE = 64
 """Points whose k-th neighbour distance sets the grid's cell size (:func:`_grid_knn`)."""
 
 
-def _grid_knn(p32: np.ndarray, k: int, threads: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def _grid_knn(p32: np.ndarray, k: int, threads: int = 2):
     """(n, k) neighbour indices and FLANN float32 squared distances, nearest first (equal
-    distances: lower index first), by an exact search on a uniform grid.
+    distances: lower index first), by an exact search on a uniform grid, and (n,) the
+    distance of the (k + 1)-th neighbour (inf when k = n).
 
-    The cell size is the 90th percentile of the k-th neighbour distance of 64 points spread
-    evenly over the index range (found by brute force), so that the 27 cells around most
-    points hold their k nearest. Each point is compared with every point of those cells;
-    its list is kept where it is provably exact (the k-th distance is less than the distance
-    from the point to the outside of the cells searched, see
+    The cell size is the 90th percentile of the (k + 1)-th neighbour distance of 64 points
+    spread evenly over the index range (found by brute force), so that the 27 cells around
+    most points hold their k + 1 nearest. Each point is compared with every point of those
+    cells; its list is kept where it is provably exact (the (k + 1)-th distance is less than
+    the distance from the point to the outside of the cells searched, see
     :func:`surfcli.rus.region_growing_jit.grid_knn_cells`); the other rows are searched
     again over the 125 cells around them, and what remains (isolated points) with scipy's
     kd-tree, ranked the same way. Two threads share the cells (the compiled loop releases
@@ -177,41 +234,54 @@ def _grid_knn(p32: np.ndarray, k: int, threads: int = 2) -> tuple[np.ndarray, np
     from surfcli.rus import region_growing_jit as jit
 
     n = len(p32)
+    kr = min(n, k + 1)
+    out_i = np.empty((n, k), np.int64)
+    out_d = np.empty((n, k), np.float32)
+    tail = np.full(n, np.inf, np.float32)
     p64 = p32.astype(np.float64)
     sample = np.unique(np.linspace(0, n - 1, min(n, _GRID_SAMPLE)).astype(np.int64))
-    d_k = np.sqrt(jit.kth_sqdist(p32, sample, k))
+    d_k = np.sqrt(jit.kth_sqdist(p32, sample, kr))
     size = float(np.quantile(d_k, 0.9)) * 1.05
     origin = p64.min(axis=0)
     span = p64.max(axis=0) - origin
     if not size > 0 or np.any(span / size > 1.0e6):  # degenerate or absurdly fine grid
-        return _ranked_by_index(p32, np.arange(n), k)
+        _fill_ranked_by_index(p32, np.arange(n), kr, out_i, out_d, tail)
+        return out_i, out_d, tail
     cell = np.floor((p64 - origin) / size).astype(np.int64)
     dims = cell.max(axis=0) + 1
     key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     order = np.argsort(key, kind="stable")
     ucell, ustart, ucount = np.unique(key[order], return_index=True, return_counts=True)
-    out_i = np.empty((n, k), np.int64)
-    out_d = np.empty((n, k), np.float32)
     ok = np.zeros(n, np.bool_)
     # split the cells into parts of about equal work (points x candidates ~ points²)
     w = np.cumsum(ucount.astype(np.float64) ** 2)
     bounds = sorted({0, len(ucell)} | {int(np.searchsorted(w, w[-1] * t / threads))
                                        for t in range(1, threads)})
     args = (p32, order, ucell, ustart.astype(np.int64), ucount.astype(np.int64),
-            dims.astype(np.int64), origin, size, k)
+            dims.astype(np.int64), origin, size, kr)
     todo = np.ones(n, np.bool_)
     for ring in (1, 2):
         with ThreadPoolExecutor(max_workers=len(bounds) - 1) as ex:
             list(ex.map(lambda b: jit.grid_knn_cells(*args, ring, b[0], b[1], todo, out_i,
-                                                     out_d, ok),
+                                                     out_d, tail, ok),
                         zip(bounds[:-1], bounds[1:])))
         todo = ~ok
         if not todo.any():
             break
     bad = np.flatnonzero(todo)
     if bad.size:
-        out_i[bad], out_d[bad] = _ranked_by_index(p32, bad, k)
-    return out_i, out_d
+        _fill_ranked_by_index(p32, bad, kr, out_i, out_d, tail)
+    return out_i, out_d, tail
+
+
+def _fill_ranked_by_index(p32, rows, kr, out_i, out_d, tail):
+    """Rows ``rows`` of ``out_i``, ``out_d`` (their first k neighbours) and ``tail`` (the
+    (k + 1)-th distance, when ``kr`` = k + 1) by :func:`_ranked_by_index`."""
+    k = out_i.shape[1]
+    bi, bd = _ranked_by_index(p32, rows, kr)
+    out_i[rows], out_d[rows] = bi[:, :k], bd[:, :k]
+    if kr > k:
+        tail[rows] = bd[:, k]
 
 
 def _ranked_by_index(p32: np.ndarray, rows: np.ndarray, k: int):
@@ -257,9 +327,12 @@ def _rank_by_flann_distance(p32, idx, rows=None, chunk=32768):
     return out_i, out_d
 
 
-def _flann_tie_order(p32, idx, d2, cuts):
+def _flann_tie_order(p32, idx, d2, cuts, qrows=None, tree=None, skip=None):
     """Reorder, in place, the groups of equal distance that straddle a cut (positions c-1
-    and c equal) into the order FLANN's search meets their points."""
+    and c equal) into the order FLANN's search meets their points. Row r of ``idx`` lists
+    the neighbours of point ``qrows[r]`` (default r); rows ``skip`` are left as they are.
+    ``tree``: FLANN's tree of ``p32`` if already built. Returns the tree (None when no tie
+    needed it)."""
     from surfcli.rus.flann_ties import flann_tree, flann_visit_keys
 
     mask = np.zeros(idx.shape, bool)
@@ -267,14 +340,20 @@ def _flann_tie_order(p32, idx, d2, cuts):
         r = np.flatnonzero(d2[:, c - 1] == d2[:, c])
         if r.size:
             mask[r] |= d2[r] == d2[r, c - 1, None]
+    if skip is not None and len(skip):
+        mask[skip] = False
     if not mask.any():
-        return
+        return tree
     rows, cols = np.nonzero(mask)
     val = d2[rows, cols]
-    keys = flann_visit_keys(flann_tree(p32), p32, rows, idx[rows, cols])
+    if tree is None:
+        tree = flann_tree(p32)
+    query = rows if qrows is None else np.asarray(qrows)[rows]
+    keys = flann_visit_keys(tree, p32, query, idx[rows, cols])
     order = np.lexsort(tuple(keys[::-1]) + (val, rows))
     slots = np.lexsort((cols, val, rows))
     idx[rows[slots], cols[slots]] = idx[rows[order], cols[order]]
+    return tree
 
 
 @dataclass

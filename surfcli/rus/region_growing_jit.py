@@ -487,18 +487,42 @@ def _rank_row(p32, idx, r, out_i, out_d):
 
 
 @njit(**_JIT)
-def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kk, ring, u_lo,
-                   u_hi, todo, out_i, out_d, ok):
-    """The ``kk`` nearest neighbours, by FLANN's float32 squared distance (ties: lower index
+def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ring, u_lo,
+                   u_hi, todo, out_i, out_d, tail_d, ok):
+    """The ``kr`` nearest neighbours, by FLANN's float32 squared distance (ties: lower index
     first), of the points of the occupied grid cells ``u_lo..u_hi-1`` among the points of
-    the 3 × 3 × 3 cells around each one. ``ucell``: sorted keys ``(cx·dims[1] + cy)·dims[2]
+    the (2 ring + 1)³ cells around each one. ``ucell``: sorted keys ``(cx·dims[1] + cy)·dims[2]
     + cz`` of the occupied cells; ``order``: point indices sorted by key; cell u holds
-    ``order[ustart[u]:ustart[u] + ucount[u]]``. Writes rows of ``out_i``, ``out_d`` and
-    ``ok``: True where the result is exact, i.e. at least ``kk`` candidates and the kk-th
-    distance below the squared distance from the point to the outside of those cells
-    (a point outside them is farther), with a relative margin far above float32 rounding."""
+    ``order[ustart[u]:ustart[u] + ucount[u]]``. Writes the first ``k`` = ``out_i.shape[1]``
+    neighbours to rows of ``out_i``, ``out_d``, the distance of the (k + 1)-th to
+    ``tail_d`` when ``kr`` = k + 1, and ``ok``: True where the result is exact, i.e. at least
+    ``kr`` candidates and the kr-th distance below the squared distance from the point to
+    the outside of those cells (a point outside them is farther), with a relative margin far
+    above float32 rounding.
+
+    Per point, the candidates within a bound of its kr-th distance (the previous point's,
+    plus the distance between the two: the kr-th neighbour distance among a fixed set is
+    1-Lipschitz) are ranked by a counting sort on their distance (buckets uniform in the
+    squared distance, which a surface fills about evenly) and an insertion sort within each
+    bucket, by the key (distance bits, index): only the buckets up to the kr-th place are
+    sorted."""
     n_u = len(ucell)
-    cand = np.empty(64, np.int64)
+    k = out_i.shape[1]
+    cap = 64
+    cand = np.empty(cap, np.int64)
+    keys = np.empty(cap, np.int64)
+    bkt = np.empty(cap, np.int64)
+    d = np.empty(cap, np.float32)
+    tmp = np.empty(cap, np.int64)
+    count = np.empty(cap + 1, np.int64)
+    cxs = np.empty(cap, np.float32)
+    cys = np.empty(cap, np.float32)
+    czs = np.empty(cap, np.float32)
+    head = np.empty(kr, np.int64)
+    obits = out_d.view(np.int32)
+    tbits = tail_d.view(np.int32)
+    prev = -1
+    prev_dk = 0.0
     for u in range(u_lo, u_hi):
         busy = False
         for t in range(ustart[u], ustart[u] + ucount[u]):
@@ -535,27 +559,29 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kk, ri
                     for t in range(c):
                         cand[m + t] = order[s0 + t]
                     m += c
+        if m > cap:
+            cap = len(cand)
+            keys = np.empty(cap, np.int64)
+            bkt = np.empty(cap, np.int64)
+            d = np.empty(cap, np.float32)
+            tmp = np.empty(cap, np.int64)
+            count = np.empty(cap + 1, np.int64)
+            cxs = np.empty(cap, np.float32)
+            cys = np.empty(cap, np.float32)
+            czs = np.empty(cap, np.float32)
+        dbits = d.view(np.int32)
         lo0 = origin[0] + cx * size
         lo1 = origin[1] + cy * size
         lo2 = origin[2] + cz * size
-        keys = np.empty(m, np.int64)
-        d = np.empty(m, np.float32)
-        dbits = d.view(np.int32)
-        top = np.empty(kk, np.int32)
-        cxs = np.empty(m, np.float32)
-        cys = np.empty(m, np.float32)
-        czs = np.empty(m, np.float32)
         for c in range(m):
             cxs[c] = p32[cand[c], 0]
             cys[c] = p32[cand[c], 1]
             czs[c] = p32[cand[c], 2]
-        prev = -1
-        prev_dk = 0.0
         for t in range(ustart[u], ustart[u] + ucount[u]):
             q = order[t]
             if not todo[q]:
                 continue
-            if m < kk:
+            if m < kr:
                 ok[q] = False
                 continue
             q0, q1, q2 = p32[q, 0], p32[q, 1], p32[q, 2]
@@ -567,40 +593,85 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kk, ri
                 e = q2 - czs[c]
                 s += e * e
                 d[c] = s
-            # The k-th neighbour distance among a fixed set is 1-Lipschitz: the previous
-            # point's, plus the distance between the two, bounds this one's (with a relative
-            # margin far above float32 rounding), so only candidates within it are ranked.
-            n_keep = m
+            # candidates within the bound (positions into cand); all of them when fewer
+            # than kr are (the bound holds for the whole cloud, not for these cells)
+            n_keep = 0
+            t2 = 0.0
             if prev >= 0:
                 e0 = float(q0) - float(p32[prev, 0])
                 e1 = float(q1) - float(p32[prev, 1])
                 e2 = float(q2) - float(p32[prev, 2])
                 bound = prev_dk + np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
                 t2 = bound * bound * (1.0 + 1e-5) + 1e-30
-                n_keep = 0
                 for c in range(m):
                     if d[c] <= t2:
-                        keys[n_keep] = (np.int64(dbits[c]) << 32) | cand[c]
+                        keys[n_keep] = c
                         n_keep += 1
-            if n_keep < kk or prev < 0:  # (n_keep < kk cannot happen; kept as a guard)
+            if n_keep < kr:
                 n_keep = m
+                t2 = 0.0
                 for c in range(m):
-                    # non-negative float32 order is its bit pattern's order: (distance, index)
-                    keys[c] = (np.int64(dbits[c]) << 32) | cand[c]
-            _select(keys[:n_keep], kk)
-            head = np.sort(keys[:kk])
-            for c in range(kk):
+                    keys[c] = c
+                    t2 = max(t2, float(d[c]))
+            # bucket of each kept candidate (monotone in its distance), and its key
+            # (distance bits, index): non-negative float32 order is its bit pattern's
+            scale = n_keep / (t2 * (1.0 + 1e-6) + 1e-300)
+            for i in range(n_keep):
+                c = keys[i]
+                b = int(float(d[c]) * scale)
+                bkt[i] = min(b, n_keep - 1)
+                keys[i] = (np.int64(dbits[c]) << 32) | cand[c]
+            _bucket_head(keys, bkt, n_keep, kr, count, tmp, head)
+            for c in range(k):
                 out_i[q, c] = head[c] & 0xFFFFFFFF
-                top[c] = np.int32(head[c] >> 32)
-            out_d[q, :] = top.view(np.float32)
+                obits[q, c] = np.int32(head[c] >> 32)
+            if kr > k:
+                tbits[q] = np.int32(head[k] >> 32)
+                last_d = float(tail_d[q])
+            else:
+                last_d = float(out_d[q, k - 1])
             prev = q
-            prev_dk = np.sqrt(float(out_d[q, kk - 1]))
+            prev_dk = np.sqrt(last_d)
             # distance from q to the outside of the cells searched, in float64
             g = min(float(q0) - lo0, lo0 + size - float(q0), float(q1) - lo1,
                     lo1 + size - float(q1), float(q2) - lo2, lo2 + size - float(q2))
             reach = ring * size + max(g, 0.0)
-            ok[q] = float(out_d[q, kk - 1]) < reach * reach * (1.0 - 1e-5)
+            ok[q] = last_d < reach * reach * (1.0 - 1e-5)
 
+
+@njit(**_JIT)
+def _bucket_head(keys, bkt, n, kr, count, tmp, head):
+    """``head[:kr]`` = the ``kr`` smallest of the distinct ``keys[:n]``, ascending, where
+    ``bkt[:n]`` (in 0..n-1) is non-decreasing in the key: a counting sort by bucket up to
+    the bucket that holds the kr-th key, then an insertion sort within each bucket."""
+    for b in range(n + 1):
+        count[b] = 0
+    for c in range(n):
+        count[bkt[c] + 1] += 1
+    last = n - 1
+    for b in range(n):  # prefix sums as far as the bucket where kr is reached
+        count[b + 1] += count[b]
+        if count[b + 1] >= kr:
+            last = b
+            break
+    for c in range(n):  # count[b]: next free slot of bucket b (b <= last)
+        b = bkt[c]
+        if b <= last:
+            tmp[count[b]] = keys[c]
+            count[b] += 1
+    lo = 0
+    for b in range(last + 1):  # count[b]: end of bucket b
+        hi = count[b]
+        for i in range(lo + 1, hi):
+            v = tmp[i]
+            j = i - 1
+            while j >= lo and tmp[j] > v:
+                tmp[j + 1] = tmp[j]
+                j -= 1
+            tmp[j + 1] = v
+        lo = hi
+    for c in range(kr):
+        head[c] = tmp[c]
 
 
 @njit(**_JIT)
@@ -619,31 +690,3 @@ def kth_sqdist(p32, rows, k):
             d[j] = e0 * e0 + e1 * e1 + e2 * e2
         out[r] = np.partition(d, k - 1)[k - 1]
     return out
-
-
-@njit(**_JIT)
-def _select(keys, k):
-    """Reorder ``keys`` (distinct int64) in place so that its ``k`` smallest come first
-    (in any order): Hoare's quickselect with the median of three as pivot."""
-    lo, hi = 0, len(keys) - 1
-    target = k - 1
-    while hi > lo:
-        mid = (lo + hi) // 2
-        a, b, c = keys[lo], keys[mid], keys[hi]
-        pivot = max(min(a, b), min(max(a, b), c))
-        i, j = lo, hi
-        while i <= j:
-            while keys[i] < pivot:
-                i += 1
-            while keys[j] > pivot:
-                j -= 1
-            if i <= j:
-                keys[i], keys[j] = keys[j], keys[i]
-                i += 1
-                j -= 1
-        if target <= j:
-            hi = j
-        elif target >= i:
-            lo = i
-        else:
-            break

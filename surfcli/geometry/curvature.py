@@ -12,7 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 
-def surface_variation(points: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+def surface_variation(points: np.ndarray, neighbours: np.ndarray,
+                      compiled: bool = True) -> np.ndarray:
     """PCL curvature of each point from its neighbourhood.
 
     Parameters
@@ -22,6 +23,10 @@ def surface_variation(points: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
     neighbours : (n, k) int
         Indices of each point's neighbourhood (the point itself included, as PCL's k-search
         includes it), k >= 3.
+
+    compiled : bool
+        Form the covariances by the compiled loop (:mod:`surfcli.geometry.curvature_jit`,
+        the same values bit for bit) rather than by numpy.
 
     Returns
     -------
@@ -37,11 +42,18 @@ def surface_variation(points: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
     if len(points) == 0:
         return np.zeros(0)
     out = np.empty(len(points))
+    if compiled:
+        from surfcli.geometry.curvature_jit import covariances
+
+        all_cov = covariances(points, neighbours)
     chunk = 1 << 15  # (chunk, k, 3) temporaries stay a few tens of MB
     for lo in range(0, len(points), chunk):
-        nb = points[neighbours[lo:lo + chunk]]
-        nb = nb - nb.mean(axis=1, keepdims=True)
-        cov = np.einsum("nki,nkj->nij", nb, nb) / nb.shape[1]
+        if compiled:
+            cov = all_cov[lo:lo + chunk]
+        else:
+            nb = points[neighbours[lo:lo + chunk]]
+            nb = nb - nb.mean(axis=1, keepdims=True)
+            cov = np.einsum("nki,nkj->nij", nb, nb) / nb.shape[1]
         lam = np.linalg.eigvalsh(cov)  # ascending
         lam = np.clip(lam, 0.0, None)
         total = lam.sum(axis=1)

@@ -1,0 +1,58 @@
+"""Compiled neighbourhood covariances for :func:`surfcli.geometry.curvature.surface_variation`.
+
+numpy forms them as ``points[neighbours]`` (an (n, k, 3) copy), the centred copy and an
+``einsum``: three passes over n·k·3 values and two temporaries of that size. This loop reads
+each neighbourhood once and does the same float64 operations in the same order (the mean as
+the sum over the neighbours in list order divided by k, then each product summed in list
+order and divided by k), so the matrices are the numpy expression's bit for bit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from surfcli.geometry.jit import njit
+
+
+def covariances(points: np.ndarray, neighbours: np.ndarray, threads: int = 2) -> np.ndarray:
+    """(n, 3, 3) float64 covariance (divided by k) of each row's neighbourhood, computed in
+    ``threads`` contiguous parts of the rows (the loop releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    nb = np.ascontiguousarray(neighbours, dtype=np.int64)
+    n = len(nb)
+    out = np.empty((n, 3, 3))
+    bounds = np.linspace(0, n, max(1, int(threads)) + 1).astype(np.int64)
+    parts = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    if len(parts) <= 1:
+        _covariances(pts, nb, 0, n, out)
+    else:
+        with ThreadPoolExecutor(max_workers=len(parts)) as ex:
+            list(ex.map(lambda ab: _covariances(pts, nb, ab[0], ab[1], out), parts))
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _covariances(pts, nb, lo, hi, out):
+    k = nb.shape[1]
+    g = np.empty((k, 3))
+    for r in range(lo, hi):
+        for j in range(k):
+            p = nb[r, j]
+            g[j, 0] = pts[p, 0]
+            g[j, 1] = pts[p, 1]
+            g[j, 2] = pts[p, 2]
+        for c in range(3):
+            s = 0.0
+            for j in range(k):
+                s += g[j, c]
+            m = s / k
+            for j in range(k):
+                g[j, c] = g[j, c] - m
+        for a in range(3):
+            for b in range(3):
+                s = 0.0
+                for j in range(k):
+                    s += g[j, a] * g[j, b]
+                out[r, a, b] = s / k

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from surfcli.blas import one_blas_thread
 from surfcli.errors import InputError, NoAnswerError
 from surfcli.runs.clouds import Cloud
 
@@ -418,6 +419,7 @@ def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ T[:3, :3].T + T[:3, 3]
 
 
+@one_blas_thread()
 def localize_cloud(cloud: Cloud | CheckedCloud, base_T_cloud: np.ndarray | None = None,
                    config: LocalizeConfig | None = None) -> LocalizeResult:
     """Find the subject cluster and the sweep's start and end points (module docstring).

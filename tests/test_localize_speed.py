@@ -138,3 +138,59 @@ def test_corrupt_compressed_block_is_a_clear_error_and_writes_nothing(tmp_path, 
     assert r.code == 2, r.err
     assert "corrupt.pcd" in r.err and "Traceback" not in r.err
     assert not (run / "localize").exists()
+
+
+@pytest.mark.parametrize("kind", ["normal", "grid", "duplicates"])
+def test_compiled_flann_tree_is_the_numpy_tree(rng, kind):
+    """FLANN's tree by its compiled sequential loops and by the level-by-level numpy
+    construction: the same permutation, leaves, links and split planes (ties on split
+    planes and repeated positions included)."""
+    from surfcli.rus.flann_ties import flann_tree
+
+    if kind == "normal":
+        p = rng.normal(size=(4000, 3)).astype(np.float32)
+    elif kind == "grid":
+        g = np.stack(np.meshgrid(np.arange(13), np.arange(9), np.arange(5)), -1)
+        p = (g.reshape(-1, 3) * 0.005).astype(np.float32)
+    else:
+        p = rng.integers(0, 3, (2500, 3)).astype(np.float32)
+    a, b = flann_tree(p), flann_tree(p, compiled=False)
+    for name in ("position", "leaf", "parent", "side", "depth", "divfeat", "divlow",
+                 "divhigh"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert len(a.parent) > len(p) // 15  # a tree of many levels, not one leaf
+
+
+def test_compiled_covariances_give_numpys_curvature_bits(rng):
+    """surface_variation with the compiled covariance loop and with numpy's gather, centring
+    and einsum: the same float64 values, bit for bit, for several neighbourhood sizes."""
+    from surfcli.geometry.curvature import surface_variation
+
+    u = rng.random((3000, 2))
+    pts = np.column_stack([u, 0.05 * np.sin(5 * u[:, 0]) + 0.002 * rng.normal(size=3000)])
+    for k in (3, 13, 50):
+        nb = knn_graph(pts, k).index
+        a = surface_variation(pts, nb)
+        b = surface_variation(pts, nb, compiled=False)
+        assert np.array_equal(a, b)
+        assert 0 < a.mean() < 1 / 3
+
+
+def test_grid_knn_ties_at_the_kth_place_and_whole_cloud_lists(rng):
+    """Rows whose equal distances straddle the k-th place (a lattice) are searched wider and
+    get FLANN's order at every cut; k = n - 1 and k = n list the whole cloud: the kd-tree
+    backend's neighbour sets at each cut, and the distances of all pairs by brute force."""
+    g = np.stack(np.meshgrid(np.arange(9), np.arange(8), np.arange(3)), -1).reshape(-1, 3)
+    pts = g * 0.005
+    p32 = pts.astype(np.float32)
+    for k, cuts in ((26, (6, 18)), (len(pts) - 1, (30,)), (len(pts), (30, 100))):
+        knn = knn_graph(pts, k, backend="grid", exact_cuts=cuts)
+        ref = knn_graph(pts, k, backend="scipy", exact_cuts=cuts)
+        want, _ = _brute_force(p32, k)
+        np.testing.assert_array_equal(knn.sqdist, want)
+        assert knn.sqdist.dtype == np.float32
+        for cut in tuple(c for c in cuts if c < k) + (k,):
+            np.testing.assert_array_equal(np.sort(knn.index[:, :cut], 1),
+                                          np.sort(ref.index[:, :cut], 1))
+    tied = knn_graph(pts, 26, backend="grid").sqdist
+    assert np.sum(tied[:, 25] == _brute_force(p32, 27)[0][:, 26]) > 50

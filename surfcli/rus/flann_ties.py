@@ -57,14 +57,21 @@ class FlannTree:
     divhigh: np.ndarray
 
 
-def flann_tree(points32: np.ndarray, leaf_max_size: int = LEAF_MAX_SIZE) -> FlannTree:
+def flann_tree(points32: np.ndarray, leaf_max_size: int = LEAF_MAX_SIZE,
+               compiled: bool = True) -> FlannTree:
     """FLANN's ``KDTreeSingleIndex`` over (n, 3) float32 points (see module docstring).
 
-    Built level by level: all nodes of a depth are split at once with segment-wise numpy
-    operations (``reduceat`` over their contiguous index ranges), so the cost is a few
-    numpy calls per tree level, never per node or point."""
+    ``compiled``: FLANN's own sequential loops compiled
+    (:func:`surfcli.rus.region_growing_jit.flann_tree_arrays`, about a sixth of the CPU);
+    otherwise built level by level, all nodes of a depth split at once with segment-wise
+    numpy operations (``reduceat`` over their contiguous index ranges), a few numpy calls
+    per tree level, never per node or point. Both give the same tree."""
     p = np.ascontiguousarray(points32, dtype=np.float32)
     n = len(p)
+    if compiled and n > 0:
+        from surfcli.rus import region_growing_jit as jit
+
+        return FlannTree(*jit.flann_tree_arrays(p, int(leaf_max_size)))
     vind = np.arange(n, dtype=np.int64)
     leaf_of = np.zeros(n, np.int64)
     parent, side, depth = [np.array([-1])], [np.array([0])], [np.array([0])]

@@ -690,3 +690,152 @@ def kth_sqdist(p32, rows, k):
             d[j] = e0 * e0 + e1 * e1 + e2 * e2
         out[r] = np.partition(d, k - 1)[k - 1]
     return out
+
+
+@njit(**_JIT)
+def flann_tree_arrays(p, leaf_max_size):
+    """FLANN 1.9's ``KDTreeSingleIndex`` over (n, 3) float32 points ``p``, as
+    :func:`surfcli.rus.flann_ties.flann_tree` builds it (node ids level by level, child1s of
+    a level before its child2s; ``middleSplit`` and ``planeSplit`` in float32), by FLANN's
+    own sequential loops. Returns (position, leaf, parent, side, depth, divfeat, divlow,
+    divhigh) of :class:`surfcli.rus.flann_ties.FlannTree`."""
+    n = p.shape[0]
+    half2 = np.float32(2.0)
+    vind = np.arange(n)
+    leaf_of = np.zeros(n, np.int64)
+    cap = 2 * n + 2
+    parent = np.full(cap, -1, np.int64)
+    side = np.zeros(cap, np.int64)
+    depth = np.zeros(cap, np.int64)
+    divfeat = np.full(cap, -1, np.int64)
+    divlow = np.zeros(cap, np.float32)
+    divhigh = np.zeros(cap, np.float32)
+    ids = np.zeros(1, np.int64)
+    start = np.zeros(1, np.int64)
+    end = np.full(1, n, np.int64)
+    lo = np.empty((1, 3), np.float32)
+    hi = np.empty((1, 3), np.float32)
+    for d in range(3):
+        lo[0, d] = p[0, d]
+        hi[0, d] = p[0, d]
+        for i in range(n):
+            lo[0, d] = min(lo[0, d], p[i, d])
+            hi[0, d] = max(hi[0, d], p[i, d])
+    next_id = 1
+    level = 0
+    mn = np.empty(3, np.float32)
+    mx = np.empty(3, np.float32)
+    while len(ids) > 0:
+        m_all = len(ids)
+        m = 0
+        for a in range(m_all):
+            if end[a] - start[a] > leaf_max_size:
+                m += 1
+        n_ids = np.empty(2 * m, np.int64)
+        n_start = np.empty(2 * m, np.int64)
+        n_end = np.empty(2 * m, np.int64)
+        n_lo = np.empty((2 * m, 3), np.float32)
+        n_hi = np.empty((2 * m, 3), np.float32)
+        s = 0
+        for a in range(m_all):
+            node = ids[a]
+            b0, b1 = start[a], end[a]
+            count = b1 - b0
+            if count <= leaf_max_size:
+                for t in range(b0, b1):
+                    leaf_of[vind[t]] = node
+                continue
+            for d in range(3):
+                mn[d] = p[vind[b0], d]
+                mx[d] = p[vind[b0], d]
+            for t in range(b0 + 1, b1):
+                for d in range(3):
+                    v = p[vind[t], d]
+                    if v < mn[d]:
+                        mn[d] = v
+                    if v > mx[d]:
+                        mx[d] = v
+            # middleSplit: the widest box side, at the middle of the points' extent on it,
+            # unless another dimension's extent is wider (checked in dimension order)
+            k0 = 0
+            for d in range(1, 3):
+                if hi[a, d] - lo[a, d] > hi[a, k0] - lo[a, k0]:
+                    k0 = d
+            cutfeat = k0
+            cutval = np.float32((mn[k0] + mx[k0]) / half2)
+            max_span = np.float32(mx[k0] - mn[k0])
+            for d in range(3):
+                ex = np.float32(mx[d] - mn[d])
+                if d != k0 and np.float32(hi[a, d] - lo[a, d]) > max_span and ex > max_span:
+                    max_span = ex
+                    cutfeat = d
+                    cutval = np.float32((mn[d] + mx[d]) / half2)
+            # planeSplit: x < cutval to the left, then x <= cutval after them
+            left, right = b0, b1 - 1
+            while True:
+                while left <= right and p[vind[left], cutfeat] < cutval:
+                    left += 1
+                while left <= right and p[vind[right], cutfeat] >= cutval:
+                    right -= 1
+                if left > right:
+                    break
+                tv = vind[left]
+                vind[left] = vind[right]
+                vind[right] = tv
+                left += 1
+                right -= 1
+            lim1 = left - b0
+            right = b1 - 1
+            while True:
+                while left <= right and p[vind[left], cutfeat] <= cutval:
+                    left += 1
+                while left <= right and p[vind[right], cutfeat] > cutval:
+                    right -= 1
+                if left > right:
+                    break
+                tv = vind[left]
+                vind[left] = vind[right]
+                vind[right] = tv
+                left += 1
+                right -= 1
+            lim2 = left - b0
+            half = count // 2
+            if lim1 > half:
+                idx = lim1
+            elif lim2 < half:
+                idx = lim2
+            else:
+                idx = half
+            low = p[vind[b0], cutfeat]
+            for t in range(b0 + 1, b0 + idx):
+                low = max(low, p[vind[t], cutfeat])
+            high = p[vind[b0 + idx], cutfeat]
+            for t in range(b0 + idx + 1, b1):
+                high = min(high, p[vind[t], cutfeat])
+            divfeat[node] = cutfeat
+            divlow[node] = low
+            divhigh[node] = high
+            for c in range(2):
+                j = s + c * m
+                cid = next_id + s + c * m
+                n_ids[j] = cid
+                parent[cid] = node
+                side[cid] = c
+                depth[cid] = level + 1
+                for d in range(3):
+                    n_lo[j, d] = lo[a, d]
+                    n_hi[j, d] = hi[a, d]
+            n_hi[s, cutfeat] = cutval
+            n_lo[s + m, cutfeat] = cutval
+            n_start[s], n_end[s] = b0, b0 + idx
+            n_start[s + m], n_end[s + m] = b0 + idx, b1
+            s += 1
+        next_id += 2 * m
+        ids, start, end, lo, hi = n_ids, n_start, n_end, n_lo, n_hi
+        level += 1
+    position = np.empty(n, np.int64)
+    for i in range(n):
+        position[vind[i]] = i
+    return (position, leaf_of, parent[:next_id].copy(), side[:next_id].copy(),
+            depth[:next_id].copy(), divfeat[:next_id].copy(), divlow[:next_id].copy(),
+            divhigh[:next_id].copy())

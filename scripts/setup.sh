@@ -56,6 +56,9 @@ from surfcli.registration.composite import VoxelFusion
 from surfcli.geometry.knn_grid import knn_distances
 from surfcli.geometry.support_plane import ransac_plane
 f = VoxelFusion(0.01, buffer_points=100, eager=True); f.add(p, c); f.add(p, c); f.result()
-knn_distances(p, p, 5); ransac_plane(p, 0.01, 10)" \
+knn_distances(p, p, 5); ransac_plane(p, 0.01, 10)
+from surfcli.geometry.curvature import surface_variation
+from surfcli.rus.flann_ties import flann_tree
+surface_variation(p, knn_graph(p, 50).index); flann_tree(p.astype(np.float32))" \
   || echo "setup: numba warm-up failed (the first localize compiles instead)" >&2
 echo "setup: ready (.venv/bin/surfcli)" >&2

@@ -500,8 +500,8 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
     the outside of those cells (a point outside them is farther), with a relative margin far
     above float32 rounding.
 
-    Per point, the candidates within a bound of its kr-th distance (the previous point's,
-    plus the distance between the two: the kr-th neighbour distance among a fixed set is
+    Per point, the candidates within a bound of its kr-th distance (another point's plus
+    the distance between the two: the kr-th neighbour distance among a fixed set is
     1-Lipschitz) are ranked by a counting sort on their distance (buckets uniform in the
     squared distance, which a surface fills about evenly) and an insertion sort within each
     bucket, by the key (distance bits, index): only the buckets up to the kr-th place are
@@ -518,6 +518,7 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
     cxs = np.empty(cap, np.float32)
     cys = np.empty(cap, np.float32)
     czs = np.empty(cap, np.float32)
+    own_dk = np.empty(cap)
     head = np.empty(kr, np.int64)
     obits = out_d.view(np.int32)
     tbits = tail_d.view(np.int32)
@@ -534,6 +535,7 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
         cy = (key // dims[2]) % dims[1]
         cx = key // (dims[2] * dims[1])
         m = 0
+        own_lo = 0
         for dx in range(-ring, ring + 1):
             x = cx + dx
             if x < 0 or x >= dims[0]:
@@ -556,6 +558,8 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
                         grown[:m] = cand[:m]
                         cand = grown
                     s0 = ustart[j]
+                    if j == u:
+                        own_lo = m
                     for t in range(c):
                         cand[m + t] = order[s0 + t]
                     m += c
@@ -569,6 +573,10 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
             cxs = np.empty(cap, np.float32)
             cys = np.empty(cap, np.float32)
             czs = np.empty(cap, np.float32)
+            own_dk = np.empty(cap)
+        own_hi = own_lo + ucount[u]
+        for c in range(own_lo, own_hi):
+            own_dk[c] = -1.0  # not yet ranked in this pass
         dbits = d.view(np.int32)
         lo0 = origin[0] + cx * size
         lo1 = origin[1] + cy * size
@@ -593,20 +601,27 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
                 e = q2 - czs[c]
                 s += e * e
                 d[c] = s
-            # candidates within the bound (positions into cand); all of them when fewer
-            # than kr are (the bound holds for the whole cloud, not for these cells)
-            n_keep = 0
-            t2 = 0.0
+            # A bound of the kr-th distance: that of a point ranked before, plus its
+            # distance to q (1-Lipschitz), the least over this cell's points ranked so far
+            # (the same candidates) and the previous point. Only the candidates within it
+            # are ranked; when fewer than kr are, all of them, so the result never depends
+            # on the bound, only the work does.
+            bound = np.inf
             if prev >= 0:
                 e0 = float(q0) - float(p32[prev, 0])
                 e1 = float(q1) - float(p32[prev, 1])
                 e2 = float(q2) - float(p32[prev, 2])
                 bound = prev_dk + np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            for c in range(own_lo, own_hi):
+                if own_dk[c] >= 0.0:
+                    bound = min(bound, own_dk[c] + np.sqrt(float(d[c])))
+            n_keep = 0
+            t2 = 0.0
+            if bound < np.inf:
                 t2 = bound * bound * (1.0 + 1e-5) + 1e-30
-                for c in range(m):
-                    if d[c] <= t2:
-                        keys[n_keep] = c
-                        n_keep += 1
+                for c in range(m):  # compaction without a branch to mispredict
+                    keys[n_keep] = c
+                    n_keep += d[c] <= t2
             if n_keep < kr:
                 n_keep = m
                 t2 = 0.0
@@ -632,6 +647,7 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
                 last_d = float(out_d[q, k - 1])
             prev = q
             prev_dk = np.sqrt(last_d)
+            own_dk[own_lo + t - ustart[u]] = prev_dk
             # distance from q to the outside of the cells searched, in float64
             g = min(float(q0) - lo0, lo0 + size - float(q0), float(q1) - lo1,
                     lo1 + size - float(q1), float(q2) - lo2, lo2 + size - float(q2))

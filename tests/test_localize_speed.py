@@ -194,3 +194,18 @@ def test_grid_knn_ties_at_the_kth_place_and_whole_cloud_lists(rng):
                                           np.sort(ref.index[:, :cut], 1))
     tied = knn_graph(pts, 26, backend="grid").sqdist
     assert np.sum(tied[:, 25] == _brute_force(p32, 27)[0][:, 26]) > 50
+
+
+def test_kth_sqdist_is_the_kth_smallest_of_all(rng):
+    """The grid's cell size comes from the k-th neighbour distance of sample points, found
+    among the points within four times the previous sample's (or all of them): on a cloud of
+    two densities 20x apart it is numpy's k-th smallest squared distance exactly."""
+    from surfcli.rus.region_growing_jit import kth_sqdist
+
+    p = rng.normal(size=(3000, 3)) * np.where(rng.random((3000, 1)) < 0.5, 1.0, 20.0)
+    p32 = p.astype(np.float32)
+    rows = np.arange(0, 3000, 37)
+    e = p32[rows][:, None, :] - p32[None]  # float32, summed in the loop's order
+    sq = e * e
+    want = np.partition((sq[..., 0] + sq[..., 1]) + sq[..., 2], 49, axis=1)[:, 49]
+    np.testing.assert_array_equal(kth_sqdist(p32, rows, 50), want)

@@ -692,19 +692,30 @@ def _bucket_head(keys, bkt, n, kr, count, tmp, head):
 
 @njit(**_JIT)
 def kth_sqdist(p32, rows, k):
-    """(len(rows),) float64: squared distance from each of ``rows`` to its k-th nearest point
-    (itself first), by brute force."""
+    """(len(rows),) float64: squared distance (summed in float32) from each of ``rows`` to
+    its k-th nearest point (itself first), by brute force: the k-th smallest of all, taken
+    among those within four times the previous row's answer when at least k are."""
     n = len(p32)
     out = np.empty(len(rows))
     d = np.empty(n)
+    near = np.empty(n)
+    limit = np.inf  # four times the previous row's answer: the k-th is within it if k are
     for r in range(len(rows)):
         q = rows[r]
+        m = 0
         for j in range(n):
             e0 = float(p32[q, 0]) - float(p32[j, 0])
             e1 = float(p32[q, 1]) - float(p32[j, 1])
             e2 = float(p32[q, 2]) - float(p32[j, 2])
-            d[j] = e0 * e0 + e1 * e1 + e2 * e2
-        out[r] = np.partition(d, k - 1)[k - 1]
+            v = e0 * e0 + e1 * e1 + e2 * e2
+            d[j] = v
+            near[m] = v
+            m += v <= limit
+        if m >= k:  # the k smallest are all among those within the limit
+            out[r] = np.partition(near[:m], k - 1)[k - 1]
+        else:
+            out[r] = np.partition(d, k - 1)[k - 1]
+        limit = 4.0 * out[r]
     return out
 
 

@@ -344,16 +344,20 @@ def _flann_tie_order(p32, idx, d2, cuts, qrows=None, tree=None, skip=None):
     needed it)."""
     from surfcli.rus.flann_ties import flann_tree, flann_visit_keys
 
-    mask = np.zeros(idx.shape, bool)
-    for c in cuts:
-        r = np.flatnonzero(d2[:, c - 1] == d2[:, c])
-        if r.size:
-            mask[r] |= d2[r] == d2[r, c - 1, None]
+    tied = [np.flatnonzero(d2[:, c - 1] == d2[:, c]) for c in cuts]
+    cand = np.unique(np.concatenate(tied)) if tied else np.zeros(0, np.int64)
     if skip is not None and len(skip):
-        mask[skip] = False
-    if not mask.any():
+        cand = np.setdiff1d(cand, skip)
+    if cand.size == 0:
         return tree
+    # the entries equal to the distance at a cut, in the rows where that tie straddles it
+    sub = d2[cand]
+    mask = np.zeros(sub.shape, bool)
+    for c, r in zip(cuts, tied):
+        r = np.flatnonzero(np.isin(cand, r))
+        mask[r] |= sub[r] == sub[r, c - 1, None]
     rows, cols = np.nonzero(mask)
+    rows = cand[rows]
     val = d2[rows, cols]
     if tree is None:
         tree = flann_tree(p32)

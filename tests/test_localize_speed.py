@@ -209,3 +209,13 @@ def test_kth_sqdist_is_the_kth_smallest_of_all(rng):
     sq = e * e
     want = np.partition((sq[..., 0] + sq[..., 1]) + sq[..., 2], 49, axis=1)[:, 49]
     np.testing.assert_array_equal(kth_sqdist(p32, rows, 50), want)
+
+
+def test_knn_graph_refuses_non_finite_points(rng):
+    p = rng.random((500, 3))
+    p[7] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        knn_graph(p, 20)
+    p[7] = [0.5, np.inf, 0.5]
+    with pytest.raises(ValueError, match="finite"):
+        knn_graph(p, 20, backend="scipy")

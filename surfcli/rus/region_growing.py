@@ -104,6 +104,8 @@ def knn_graph(points: np.ndarray, k: int, backend: str = "grid",
         raise ValueError(f"points must be (n, 3), got {points.shape}")
     if backend not in ("grid", "open3d", "scipy"):
         raise ValueError(f"backend must be 'grid', 'open3d' or 'scipy', got {backend!r}")
+    if not np.isfinite(points).all():
+        raise ValueError("points must be finite (drop NaN and infinite points first)")
     p32 = np.ascontiguousarray(points, dtype=np.float32)
     n = len(points)
     k = max(1, min(int(k), n))

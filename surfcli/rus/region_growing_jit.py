@@ -535,7 +535,7 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
         cy = (key // dims[2]) % dims[1]
         cx = key // (dims[2] * dims[1])
         m = 0
-        own_lo = 0
+        own_lo, own_hi = 0, 0  # where the cell's own points lie in cand
         for dx in range(-ring, ring + 1):
             x = cx + dx
             if x < 0 or x >= dims[0]:
@@ -559,7 +559,7 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
                         cand = grown
                     s0 = ustart[j]
                     if j == u:
-                        own_lo = m
+                        own_lo, own_hi = m, m + c
                     for t in range(c):
                         cand[m + t] = order[s0 + t]
                     m += c
@@ -574,7 +574,6 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
             cys = np.empty(cap, np.float32)
             czs = np.empty(cap, np.float32)
             own_dk = np.empty(cap)
-        own_hi = own_lo + ucount[u]
         for c in range(own_lo, own_hi):
             own_dk[c] = -1.0  # not yet ranked in this pass
         dbits = d.view(np.int32)
@@ -633,8 +632,7 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
             scale = n_keep / (t2 * (1.0 + 1e-6) + 1e-300)
             for i in range(n_keep):
                 c = keys[i]
-                b = int(float(d[c]) * scale)
-                bkt[i] = min(b, n_keep - 1)
+                bkt[i] = int(min(n_keep - 1.0, float(d[c]) * scale))
                 keys[i] = (np.int64(dbits[c]) << 32) | cand[c]
             _bucket_head(keys, bkt, n_keep, kr, count, tmp, head)
             for c in range(k):
@@ -647,7 +645,8 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
                 last_d = float(out_d[q, k - 1])
             prev = q
             prev_dk = np.sqrt(last_d)
-            own_dk[own_lo + t - ustart[u]] = prev_dk
+            if own_hi > own_lo:
+                own_dk[own_lo + t - ustart[u]] = prev_dk
             # distance from q to the outside of the cells searched, in float64
             g = min(float(q0) - lo0, lo0 + size - float(q0), float(q1) - lo1,
                     lo1 + size - float(q1), float(q2) - lo2, lo2 + size - float(q2))

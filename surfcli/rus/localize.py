@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from surfcli.blas import one_blas_thread
 from surfcli.errors import InputError, NoAnswerError
 from surfcli.runs.clouds import Cloud
 
@@ -429,6 +430,7 @@ def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ T[:3, :3].T + T[:3, 3]
 
 
+@one_blas_thread()
 def localize_cloud(cloud: Cloud | CheckedCloud, base_T_cloud: np.ndarray | None = None,
                    config: LocalizeConfig | None = None) -> LocalizeResult:
     """Find the subject cluster and the sweep's start and end points (module docstring).
@@ -774,7 +776,7 @@ def _split_support(labels, n_clusters, pts, knn, plane, cfg):
     cand = np.isin(labels, targets) & raised
     idx = np.flatnonzero(cand)
     nb = knn.index[idx, :min(cfg.neighbours, knn.k)]
-    d2 = knn.sqdist[idx, :min(cfg.neighbours, knn.k)]
+    d2 = knn.sqdist[idx, :min(cfg.neighbours, knn.k)].astype(np.float64)
     same = (labels[nb] == labels[idx, None]) & cand[nb] & (d2 <= (2.0 * cfg.voxel_m) ** 2)
     local = np.full(len(pts), -1, np.int64)
     local[idx] = np.arange(len(idx))

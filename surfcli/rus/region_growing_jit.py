@@ -487,18 +487,43 @@ def _rank_row(p32, idx, r, out_i, out_d):
 
 
 @njit(**_JIT)
-def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kk, ring, u_lo,
-                   u_hi, todo, out_i, out_d, ok):
-    """The ``kk`` nearest neighbours, by FLANN's float32 squared distance (ties: lower index
+def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ring, u_lo,
+                   u_hi, todo, out_i, out_d, tail_d, ok):
+    """The ``kr`` nearest neighbours, by FLANN's float32 squared distance (ties: lower index
     first), of the points of the occupied grid cells ``u_lo..u_hi-1`` among the points of
-    the 3 × 3 × 3 cells around each one. ``ucell``: sorted keys ``(cx·dims[1] + cy)·dims[2]
+    the (2 ring + 1)³ cells around each one. ``ucell``: sorted keys ``(cx·dims[1] + cy)·dims[2]
     + cz`` of the occupied cells; ``order``: point indices sorted by key; cell u holds
-    ``order[ustart[u]:ustart[u] + ucount[u]]``. Writes rows of ``out_i``, ``out_d`` and
-    ``ok``: True where the result is exact, i.e. at least ``kk`` candidates and the kk-th
-    distance below the squared distance from the point to the outside of those cells
-    (a point outside them is farther), with a relative margin far above float32 rounding."""
+    ``order[ustart[u]:ustart[u] + ucount[u]]``. Writes the first ``k`` = ``out_i.shape[1]``
+    neighbours to rows of ``out_i``, ``out_d``, the distance of the (k + 1)-th to
+    ``tail_d`` when ``kr`` = k + 1, and ``ok``: True where the result is exact, i.e. at least
+    ``kr`` candidates and the kr-th distance below the squared distance from the point to
+    the outside of those cells (a point outside them is farther), with a relative margin far
+    above float32 rounding.
+
+    Per point, the candidates within a bound of its kr-th distance (another point's plus
+    the distance between the two: the kr-th neighbour distance among a fixed set is
+    1-Lipschitz) are ranked by a counting sort on their distance (buckets uniform in the
+    squared distance, which a surface fills about evenly) and an insertion sort within each
+    bucket, by the key (distance bits, index): only the buckets up to the kr-th place are
+    sorted."""
     n_u = len(ucell)
-    cand = np.empty(64, np.int64)
+    k = out_i.shape[1]
+    cap = 64
+    cand = np.empty(cap, np.int64)
+    keys = np.empty(cap, np.int64)
+    bkt = np.empty(cap, np.int64)
+    d = np.empty(cap, np.float32)
+    tmp = np.empty(cap, np.int64)
+    count = np.empty(cap + 1, np.int64)
+    cxs = np.empty(cap, np.float32)
+    cys = np.empty(cap, np.float32)
+    czs = np.empty(cap, np.float32)
+    own_dk = np.empty(cap)
+    head = np.empty(kr, np.int64)
+    obits = out_d.view(np.int32)
+    tbits = tail_d.view(np.int32)
+    prev = -1
+    prev_dk = 0.0
     for u in range(u_lo, u_hi):
         busy = False
         for t in range(ustart[u], ustart[u] + ucount[u]):
@@ -510,6 +535,7 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kk, ri
         cy = (key // dims[2]) % dims[1]
         cx = key // (dims[2] * dims[1])
         m = 0
+        own_lo, own_hi = 0, 0  # where the cell's own points lie in cand
         for dx in range(-ring, ring + 1):
             x = cx + dx
             if x < 0 or x >= dims[0]:
@@ -532,30 +558,37 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kk, ri
                         grown[:m] = cand[:m]
                         cand = grown
                     s0 = ustart[j]
+                    if j == u:
+                        own_lo, own_hi = m, m + c
                     for t in range(c):
                         cand[m + t] = order[s0 + t]
                     m += c
+        if m > cap:
+            cap = len(cand)
+            keys = np.empty(cap, np.int64)
+            bkt = np.empty(cap, np.int64)
+            d = np.empty(cap, np.float32)
+            tmp = np.empty(cap, np.int64)
+            count = np.empty(cap + 1, np.int64)
+            cxs = np.empty(cap, np.float32)
+            cys = np.empty(cap, np.float32)
+            czs = np.empty(cap, np.float32)
+            own_dk = np.empty(cap)
+        for c in range(own_lo, own_hi):
+            own_dk[c] = -1.0  # not yet ranked in this pass
+        dbits = d.view(np.int32)
         lo0 = origin[0] + cx * size
         lo1 = origin[1] + cy * size
         lo2 = origin[2] + cz * size
-        keys = np.empty(m, np.int64)
-        d = np.empty(m, np.float32)
-        dbits = d.view(np.int32)
-        top = np.empty(kk, np.int32)
-        cxs = np.empty(m, np.float32)
-        cys = np.empty(m, np.float32)
-        czs = np.empty(m, np.float32)
         for c in range(m):
             cxs[c] = p32[cand[c], 0]
             cys[c] = p32[cand[c], 1]
             czs[c] = p32[cand[c], 2]
-        prev = -1
-        prev_dk = 0.0
         for t in range(ustart[u], ustart[u] + ucount[u]):
             q = order[t]
             if not todo[q]:
                 continue
-            if m < kk:
+            if m < kr:
                 ok[q] = False
                 continue
             q0, q1, q2 = p32[q, 0], p32[q, 1], p32[q, 2]
@@ -567,83 +600,268 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kk, ri
                 e = q2 - czs[c]
                 s += e * e
                 d[c] = s
-            # The k-th neighbour distance among a fixed set is 1-Lipschitz: the previous
-            # point's, plus the distance between the two, bounds this one's (with a relative
-            # margin far above float32 rounding), so only candidates within it are ranked.
-            n_keep = m
+            # A bound of the kr-th distance: that of a point ranked before, plus its
+            # distance to q (1-Lipschitz), the least over this cell's points ranked so far
+            # (the same candidates) and the previous point. Only the candidates within it
+            # are ranked; when fewer than kr are, all of them, so the result never depends
+            # on the bound, only the work does.
+            bound = np.inf
             if prev >= 0:
                 e0 = float(q0) - float(p32[prev, 0])
                 e1 = float(q1) - float(p32[prev, 1])
                 e2 = float(q2) - float(p32[prev, 2])
                 bound = prev_dk + np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            for c in range(own_lo, own_hi):
+                if own_dk[c] >= 0.0:
+                    bound = min(bound, own_dk[c] + np.sqrt(float(d[c])))
+            n_keep = 0
+            t2 = 0.0
+            if bound < np.inf:
                 t2 = bound * bound * (1.0 + 1e-5) + 1e-30
-                n_keep = 0
-                for c in range(m):
-                    if d[c] <= t2:
-                        keys[n_keep] = (np.int64(dbits[c]) << 32) | cand[c]
-                        n_keep += 1
-            if n_keep < kk or prev < 0:  # (n_keep < kk cannot happen; kept as a guard)
+                for c in range(m):  # compaction without a branch to mispredict
+                    keys[n_keep] = c
+                    n_keep += d[c] <= t2
+            if n_keep < kr:
                 n_keep = m
+                t2 = 0.0
                 for c in range(m):
-                    # non-negative float32 order is its bit pattern's order: (distance, index)
-                    keys[c] = (np.int64(dbits[c]) << 32) | cand[c]
-            _select(keys[:n_keep], kk)
-            head = np.sort(keys[:kk])
-            for c in range(kk):
+                    keys[c] = c
+                    t2 = max(t2, float(d[c]))
+            # bucket of each kept candidate (monotone in its distance), and its key
+            # (distance bits, index): non-negative float32 order is its bit pattern's
+            scale = n_keep / (t2 * (1.0 + 1e-6) + 1e-300)
+            for i in range(n_keep):
+                c = keys[i]
+                bkt[i] = int(min(n_keep - 1.0, float(d[c]) * scale))
+                keys[i] = (np.int64(dbits[c]) << 32) | cand[c]
+            _bucket_head(keys, bkt, n_keep, kr, count, tmp, head)
+            for c in range(k):
                 out_i[q, c] = head[c] & 0xFFFFFFFF
-                top[c] = np.int32(head[c] >> 32)
-            out_d[q, :] = top.view(np.float32)
+                obits[q, c] = np.int32(head[c] >> 32)
+            if kr > k:
+                tbits[q] = np.int32(head[k] >> 32)
+                last_d = float(tail_d[q])
+            else:
+                last_d = float(out_d[q, k - 1])
             prev = q
-            prev_dk = np.sqrt(float(out_d[q, kk - 1]))
+            prev_dk = np.sqrt(last_d)
+            if own_hi > own_lo:
+                own_dk[own_lo + t - ustart[u]] = prev_dk
             # distance from q to the outside of the cells searched, in float64
             g = min(float(q0) - lo0, lo0 + size - float(q0), float(q1) - lo1,
                     lo1 + size - float(q1), float(q2) - lo2, lo2 + size - float(q2))
             reach = ring * size + max(g, 0.0)
-            ok[q] = float(out_d[q, kk - 1]) < reach * reach * (1.0 - 1e-5)
+            ok[q] = last_d < reach * reach * (1.0 - 1e-5)
 
+
+@njit(**_JIT)
+def _bucket_head(keys, bkt, n, kr, count, tmp, head):
+    """``head[:kr]`` = the ``kr`` smallest of the distinct ``keys[:n]``, ascending, where
+    ``bkt[:n]`` (in 0..n-1) is non-decreasing in the key: a counting sort by bucket up to
+    the bucket that holds the kr-th key, then an insertion sort within each bucket."""
+    for b in range(n + 1):
+        count[b] = 0
+    for c in range(n):
+        count[bkt[c] + 1] += 1
+    last = n - 1
+    for b in range(n):  # prefix sums as far as the bucket where kr is reached
+        count[b + 1] += count[b]
+        if count[b + 1] >= kr:
+            last = b
+            break
+    for c in range(n):  # count[b]: next free slot of bucket b (b <= last)
+        b = bkt[c]
+        if b <= last:
+            tmp[count[b]] = keys[c]
+            count[b] += 1
+    lo = 0
+    for b in range(last + 1):  # count[b]: end of bucket b
+        hi = count[b]
+        for i in range(lo + 1, hi):
+            v = tmp[i]
+            j = i - 1
+            while j >= lo and tmp[j] > v:
+                tmp[j + 1] = tmp[j]
+                j -= 1
+            tmp[j + 1] = v
+        lo = hi
+    for c in range(kr):
+        head[c] = tmp[c]
 
 
 @njit(**_JIT)
 def kth_sqdist(p32, rows, k):
-    """(len(rows),) float64: squared distance from each of ``rows`` to its k-th nearest point
-    (itself first), by brute force."""
+    """(len(rows),) float64: squared distance (summed in float32) from each of ``rows`` to
+    its k-th nearest point (itself first), by brute force: the k-th smallest of all, taken
+    among those within four times the previous row's answer when at least k are."""
     n = len(p32)
     out = np.empty(len(rows))
     d = np.empty(n)
+    near = np.empty(n)
+    limit = np.inf  # four times the previous row's answer: the k-th is within it if k are
     for r in range(len(rows)):
         q = rows[r]
+        m = 0
         for j in range(n):
             e0 = float(p32[q, 0]) - float(p32[j, 0])
             e1 = float(p32[q, 1]) - float(p32[j, 1])
             e2 = float(p32[q, 2]) - float(p32[j, 2])
-            d[j] = e0 * e0 + e1 * e1 + e2 * e2
-        out[r] = np.partition(d, k - 1)[k - 1]
+            v = e0 * e0 + e1 * e1 + e2 * e2
+            d[j] = v
+            near[m] = v
+            m += v <= limit
+        if m >= k:  # the k smallest are all among those within the limit
+            out[r] = np.partition(near[:m], k - 1)[k - 1]
+        else:
+            out[r] = np.partition(d, k - 1)[k - 1]
+        limit = 4.0 * out[r]
     return out
 
 
 @njit(**_JIT)
-def _select(keys, k):
-    """Reorder ``keys`` (distinct int64) in place so that its ``k`` smallest come first
-    (in any order): Hoare's quickselect with the median of three as pivot."""
-    lo, hi = 0, len(keys) - 1
-    target = k - 1
-    while hi > lo:
-        mid = (lo + hi) // 2
-        a, b, c = keys[lo], keys[mid], keys[hi]
-        pivot = max(min(a, b), min(max(a, b), c))
-        i, j = lo, hi
-        while i <= j:
-            while keys[i] < pivot:
-                i += 1
-            while keys[j] > pivot:
-                j -= 1
-            if i <= j:
-                keys[i], keys[j] = keys[j], keys[i]
-                i += 1
-                j -= 1
-        if target <= j:
-            hi = j
-        elif target >= i:
-            lo = i
-        else:
-            break
+def flann_tree_arrays(p, leaf_max_size):
+    """FLANN 1.9's ``KDTreeSingleIndex`` over (n, 3) float32 points ``p``, as
+    :func:`surfcli.rus.flann_ties.flann_tree` builds it (node ids level by level, child1s of
+    a level before its child2s; ``middleSplit`` and ``planeSplit`` in float32), by FLANN's
+    own sequential loops. Returns (position, leaf, parent, side, depth, divfeat, divlow,
+    divhigh) of :class:`surfcli.rus.flann_ties.FlannTree`."""
+    n = p.shape[0]
+    half2 = np.float32(2.0)
+    vind = np.arange(n)
+    leaf_of = np.zeros(n, np.int64)
+    cap = 2 * n + 2
+    parent = np.full(cap, -1, np.int64)
+    side = np.zeros(cap, np.int64)
+    depth = np.zeros(cap, np.int64)
+    divfeat = np.full(cap, -1, np.int64)
+    divlow = np.zeros(cap, np.float32)
+    divhigh = np.zeros(cap, np.float32)
+    ids = np.zeros(1, np.int64)
+    start = np.zeros(1, np.int64)
+    end = np.full(1, n, np.int64)
+    lo = np.empty((1, 3), np.float32)
+    hi = np.empty((1, 3), np.float32)
+    for d in range(3):
+        lo[0, d] = p[0, d]
+        hi[0, d] = p[0, d]
+        for i in range(n):
+            lo[0, d] = min(lo[0, d], p[i, d])
+            hi[0, d] = max(hi[0, d], p[i, d])
+    next_id = 1
+    level = 0
+    mn = np.empty(3, np.float32)
+    mx = np.empty(3, np.float32)
+    while len(ids) > 0:
+        m_all = len(ids)
+        m = 0
+        for a in range(m_all):
+            if end[a] - start[a] > leaf_max_size:
+                m += 1
+        n_ids = np.empty(2 * m, np.int64)
+        n_start = np.empty(2 * m, np.int64)
+        n_end = np.empty(2 * m, np.int64)
+        n_lo = np.empty((2 * m, 3), np.float32)
+        n_hi = np.empty((2 * m, 3), np.float32)
+        s = 0
+        for a in range(m_all):
+            node = ids[a]
+            b0, b1 = start[a], end[a]
+            count = b1 - b0
+            if count <= leaf_max_size:
+                for t in range(b0, b1):
+                    leaf_of[vind[t]] = node
+                continue
+            for d in range(3):
+                mn[d] = p[vind[b0], d]
+                mx[d] = p[vind[b0], d]
+            for t in range(b0 + 1, b1):
+                for d in range(3):
+                    v = p[vind[t], d]
+                    if v < mn[d]:
+                        mn[d] = v
+                    if v > mx[d]:
+                        mx[d] = v
+            # middleSplit: the widest box side, at the middle of the points' extent on it,
+            # unless another dimension's extent is wider (checked in dimension order)
+            k0 = 0
+            for d in range(1, 3):
+                if hi[a, d] - lo[a, d] > hi[a, k0] - lo[a, k0]:
+                    k0 = d
+            cutfeat = k0
+            cutval = np.float32((mn[k0] + mx[k0]) / half2)
+            max_span = np.float32(mx[k0] - mn[k0])
+            for d in range(3):
+                ex = np.float32(mx[d] - mn[d])
+                if d != k0 and np.float32(hi[a, d] - lo[a, d]) > max_span and ex > max_span:
+                    max_span = ex
+                    cutfeat = d
+                    cutval = np.float32((mn[d] + mx[d]) / half2)
+            # planeSplit: x < cutval to the left, then x <= cutval after them
+            left, right = b0, b1 - 1
+            while True:
+                while left <= right and p[vind[left], cutfeat] < cutval:
+                    left += 1
+                while left <= right and p[vind[right], cutfeat] >= cutval:
+                    right -= 1
+                if left > right:
+                    break
+                tv = vind[left]
+                vind[left] = vind[right]
+                vind[right] = tv
+                left += 1
+                right -= 1
+            lim1 = left - b0
+            right = b1 - 1
+            while True:
+                while left <= right and p[vind[left], cutfeat] <= cutval:
+                    left += 1
+                while left <= right and p[vind[right], cutfeat] > cutval:
+                    right -= 1
+                if left > right:
+                    break
+                tv = vind[left]
+                vind[left] = vind[right]
+                vind[right] = tv
+                left += 1
+                right -= 1
+            lim2 = left - b0
+            half = count // 2
+            if lim1 > half:
+                idx = lim1
+            elif lim2 < half:
+                idx = lim2
+            else:
+                idx = half
+            low = p[vind[b0], cutfeat]
+            for t in range(b0 + 1, b0 + idx):
+                low = max(low, p[vind[t], cutfeat])
+            high = p[vind[b0 + idx], cutfeat]
+            for t in range(b0 + idx + 1, b1):
+                high = min(high, p[vind[t], cutfeat])
+            divfeat[node] = cutfeat
+            divlow[node] = low
+            divhigh[node] = high
+            for c in range(2):
+                j = s + c * m
+                cid = next_id + s + c * m
+                n_ids[j] = cid
+                parent[cid] = node
+                side[cid] = c
+                depth[cid] = level + 1
+                for d in range(3):
+                    n_lo[j, d] = lo[a, d]
+                    n_hi[j, d] = hi[a, d]
+            n_hi[s, cutfeat] = cutval
+            n_lo[s + m, cutfeat] = cutval
+            n_start[s], n_end[s] = b0, b0 + idx
+            n_start[s + m], n_end[s + m] = b0 + idx, b1
+            s += 1
+        next_id += 2 * m
+        ids, start, end, lo, hi = n_ids, n_start, n_end, n_lo, n_hi
+        level += 1
+    position = np.empty(n, np.int64)
+    for i in range(n):
+        position[vind[i]] = i
+    return (position, leaf_of, parent[:next_id].copy(), side[:next_id].copy(),
+            depth[:next_id].copy(), divfeat[:next_id].copy(), divlow[:next_id].copy(),
+            divhigh[:next_id].copy())

@@ -42,6 +42,8 @@ EXPENSIVE = {
     "surfcli optimize runs/a --scene scenes/leg": "CEM 7 x 10 sweeps",
     "surfcli optimize runs/a --scene scenes/leg --optimizer bo --json | jq .best.score":
         "BO 20 sweeps",
+    "surfcli optimize runs/a --scene scenes/leg --optimizer twin --json | jq .twin.search":
+        "twin: 10 sweeps and 96 sweeps of the model",
     "surfcli optimize runs/b --rig hardware --rig-file rig.json --execute":
         "70 sweeps moved on the loopback arm",
     "surfcli nbv runs/pu --scene scenes/pu --max-views 5 --json | jq .views": "NBV, 5 views",

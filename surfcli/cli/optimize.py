@@ -11,6 +11,7 @@ from surfcli.rus.gain import GainConfig
 from surfcli.rus.optimize import OPTIMIZERS, OptimizeConfig as O
 from surfcli.rus.optimizer_bo import BOConfig
 from surfcli.rus.sweep_extent import EXTENTS, RegionConfig
+from surfcli.rus.twin import SOURCES, TwinConfig
 from surfcli.stages.optimize import RIGS, Config
 
 
@@ -25,7 +26,9 @@ from surfcli.stages.optimize import RIGS, Config
 @field_option(O, "optimizer", "--optimizer", type=click.Choice(OPTIMIZERS),
               help="cem: the paper's (70 sweeps); bo: Bayesian optimisation (20); constant: "
                    "constant heights on a grid; replay: 10 sweeps, candidates evaluated on "
-                   "replayed frames of earlier sweeps (docs/optimize.md).")
+                   "replayed frames of earlier sweeps; twin: 10 sweeps, a model of the "
+                   "subject searched in simulation, its best candidates confirmed "
+                   "(docs/optimize.md).")
 @field_option(O, "robot", "--robot", type=click.Choice([*ROBOTS, "free"], case_sensitive=False))
 @field_option(Config, "rig_file", "--rig-file", type=click.Path(dir_okay=False))
 @field_option(O, "seed", "--seed", type=int)
@@ -33,6 +36,17 @@ from surfcli.stages.optimize import RIGS, Config
 @field_option(CEMConfig, "n_agents", "--agents", type=int, help="CEM N_agents.")
 @field_option(CEMConfig, "n_best", "--best", type=int, help="CEM N_best.")
 @field_option(BOConfig, "budget", "--budget", type=int, help="bo: sweeps in total.")
+@click.option("--twin-budget", "twin_budget", type=int, default=TwinConfig.budget,
+              show_default=True,
+              help="twin: robot sweeps in total (at most 10; the model's sweep included).")
+@click.option("--twin-source", "twin_source", type=click.Choice(SOURCES),
+              default=TwinConfig.source, show_default=True,
+              help="twin: build the model from the first real sweep (sweep) or from the "
+                   "top-view capture's localize subject (top).")
+@click.option("--twin-agents", "twin_agents", type=int, default=TwinConfig.agents,
+              show_default=True, help="twin: candidates per epoch of the search on the model.")
+@click.option("--twin-epochs", "twin_epochs", type=int, default=TwinConfig.epochs,
+              show_default=True, help="twin: epochs of the search on the model.")
 @field_option(O, "height_range_m", "--height-range", metavar="LO,HI",
               help="Camera height above the subject's top, m (default: sensor min range to "
                    "+0.18 m, within the arm's reach; the paper: 0.17,0.35).")
@@ -52,7 +66,8 @@ from surfcli.stages.optimize import RIGS, Config
 @field_option(RegionConfig, "side", "--side", type=click.Choice(["left", "right"]))
 @json_option
 def optimize(run_dir, rig, scene, replay_from, optimizer, robot, rig_file, seed, n_epochs,
-             n_agents, n_best, budget, height_range_m, constant_heights_m, step_m, workers,
+             n_agents, n_best, budget, twin_budget, twin_source, twin_agents, twin_epochs,
+             height_range_m, constant_heights_m, step_m, workers,
              resweeps, grid, execute, extent, side, as_json) -> None:
     """Optimise the sweep's height profile (Eq. 6) by scan → composite → cluster → score.
 
@@ -69,6 +84,7 @@ def optimize(run_dir, rig, scene, replay_from, optimizer, robot, rig_file, seed,
     Examples:
       surfcli optimize runs/a --scene scenes/leg
       surfcli optimize runs/a --scene scenes/leg --optimizer bo --json | jq .best.score
+      surfcli optimize runs/a --scene scenes/leg --optimizer twin --json | jq .twin.search
       surfcli optimize runs/a --scene scenes/leg --resweeps 8 --json | jq .gain_over_constant
       surfcli optimize runs/a --scene scenes/cyl --optimizer constant --robot free
       surfcli optimize runs/a --scene scenes/adult --extent region --side left
@@ -87,6 +103,8 @@ def optimize(run_dir, rig, scene, replay_from, optimizer, robot, rig_file, seed,
     opt = O(optimizer=optimizer, seed=seed, robot=robot, workers=workers, step_m=step_m,
             cem=CEMConfig(n_agents=n_agents, n_best=n_best, n_epochs=n_epochs),
             bo=BOConfig(budget=budget, batch=max(1, workers)),
+            twin=TwinConfig(budget=twin_budget, source=twin_source, agents=twin_agents,
+                            epochs=twin_epochs),
             gain=GainConfig(resweeps=resweeps, grid=grid),
             constant_heights_m=_floats(constant_heights_m, "--heights"),
             height_range_m=_floats(height_range_m, "--height-range", 2))

@@ -38,9 +38,10 @@ from surfcli.rus.localize import LocalizeConfig
 from surfcli.rus.optimizer_bo import BayesOpt, BOConfig, ConstantGrid
 from surfcli.rus.sweep_segments import plan_task_sweep
 from surfcli.rus.optimizer_replay import ReplayConfig, ReplayOpt, lattice_init
+from surfcli.rus.twin import TwinConfig, TwinOpt
 from surfcli.rus.sweep_trajectory import PAPER_HEIGHT_RANGE_M, SweepPlan, plan_sweep
 
-OPTIMIZERS = ("cem", "bo", "constant", "replay")
+OPTIMIZERS = ("cem", "bo", "constant", "replay", "twin")
 NOT_RUN = ("unreachable", "refused")
 """Statuses of agents that were never swept: unreachable on the robot model, refused by the
 hardware rig's safety envelope."""
@@ -55,7 +56,9 @@ class OptimizeConfig:
     """``cem`` (the paper's, §III-G), ``bo`` (Bayesian optimisation, fewer sweeps),
     ``constant`` (constant heights on a grid: Table I and the baselines) or ``replay`` (10
     sweeps: a constant-height lattice, then candidates evaluated on its replayed frames,
-    ``rus.optimizer_replay``)."""
+    ``rus.optimizer_replay``) or ``twin`` (10 sweeps: a model of the subject from what the rig
+    recorded, searched in simulation, its best candidates confirmed by the robot,
+    ``rus.twin``)."""
     seed: int = 0
     """Seed of the optimiser's draws and of every agent's sensor noise."""
     cem: CEMConfig = field(default_factory=CEMConfig)
@@ -67,6 +70,8 @@ class OptimizeConfig:
     its interval (``rus.gain``; simulated rig only)."""
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     """Replay-optimiser settings (``optimizer = replay``)."""
+    twin: TwinConfig = field(default_factory=TwinConfig)
+    """Twin-optimiser settings (``optimizer = twin``)."""
     constant_heights_m: tuple[float, ...] | None = None
     """``constant``: heights to sweep; default every 1 cm over the range."""
     height_range_m: tuple[float, float] | None = None
@@ -508,6 +513,9 @@ class OptimizeResult:
     replayed: list[dict[str, Any]] | None = None
     """``replay``: every replayed (not swept) evaluation: search, epoch, fidelity, coeffs,
     score and the largest height error of its replayed frames."""
+    twin: dict[str, Any] | None = None
+    """``twin``: the model, its search (evaluations, seconds) and the candidates it sent to
+    the robot with their real sweeps' mean (``TwinOpt.summary``)."""
 
     def repeats(self, row: dict[str, Any]) -> list[float]:
         """Scores of every scored sweep with the same coefficients as ``row``."""
@@ -553,7 +561,8 @@ class OptimizeResult:
                                                      for v in self.replayed),
                                  "max_height_error_m": max((v["height_error_m"] or 0.0
                                                             for v in self.replayed),
-                                                           default=None)}})
+                                                           default=None)}}) | (
+                    {} if self.twin is None else {"twin": self.twin})
 
 
 class Reacher:
@@ -623,6 +632,9 @@ def make_optimizer(config: OptimizeConfig, lo: float, hi: float):
         init = [np.array([lo + (k + 0.5) / n0 * w, 0, 0, 0, 0]) for k in range(n0)]
         return BayesOpt([lo, -w / 2, -w / 2, -w / 2, -w / 2], [hi, w / 2, w / 2, w / 2, w / 2],
                         config.bo, seed=config.seed, init_x=init)
+    if config.optimizer == "twin":
+        return TwinOpt([lo, -w / 2, -w / 2, -w / 2, -w / 2], [hi, w / 2, w / 2, w / 2, w / 2],
+                       config.twin, seed=config.seed)
     if config.optimizer == "replay":
         w = hi - lo
         return ReplayOpt([lo, -w / 2, -w / 2, -w / 2, -w / 2], [hi, w / 2, w / 2, w / 2, w / 2],
@@ -641,7 +653,9 @@ HISTORY_FIELDS = ["round", "agent", "seed", "status", "a0", "a1", "a2", "a3", "a
 def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
                    on_row: Callable[[dict[str, Any]], None] | None = None,
                    on_round: Callable[[int, int], None] | None = None,
-                   runner: Callable[..., dict[str, Any]] | None = None) -> OptimizeResult:
+                   runner: Callable[..., dict[str, Any]] | None = None,
+                   top_view: tuple | None = None, twin_dir: str | None = None
+                   ) -> OptimizeResult:
     """Optimise the Eq. 6 coefficients for the sweep of ``task`` (module docstring).
 
     ``runner(round, agent, coeffs, seed, plan)`` replaces the simulated sweep
@@ -649,6 +663,10 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     agent order (no pool: there is one arm). It returns ``evaluate_agent``'s dict, with
     ``status`` ``refused`` (and ``message``) for a sweep the safety envelope refuses, and
     may give its own ``robot_s``.
+
+    ``top_view``: (subject points, colours, all points, colours) of the top-view capture in
+    the scene frame, the twin optimiser's model with ``source = top``; ``twin_dir``: a folder
+    to keep the twin's model scene in (else a temporary one, removed).
 
     ``on_row(row)`` is called for every agent in agent order as soon as it is known (the
     command writes history.csv there, so a failure keeps what was written); ``on_round(r, k)``
@@ -673,6 +691,16 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     pool = (ProcessPoolExecutor(config.workers, initializer=_worker_init)
             if config.workers > 1 and runner is None else None)
     keep = bool(getattr(opt, "wants_frames", False))
+    twin = isinstance(opt, TwinOpt)
+    if twin:  # the model's evaluations: simulated sweeps of the model scene, in the pool
+        opt.task, opt.top_view, opt.save_dir = task, top_view, twin_dir
+        opt.evaluate = lambda jobs: list(pool.map(_evaluate_star, jobs) if pool
+                                         else map(_evaluate_star, jobs))
+        keep_jobs = True
+        if runner is not None and hasattr(runner, "keep_frames"):
+            runner.keep_frames = True
+    else:
+        keep_jobs = keep
     if keep:  # the replay optimiser: candidates' heights, and replayed composites scored
         # the heights of the poses a sweep of x records (segments included), so the frame
         # bank's positions are the recorded frames'
@@ -692,7 +720,7 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
             reach = [reacher.check(p.scene_T_cam) for p in plans]
             seeds = [int(np.random.SeedSequence([config.seed, rnd, k]).generate_state(1)[0])
                      for k in range(len(X))]
-            jobs = [(task, X[k], seeds[k]) + ((True,) if keep else ())
+            jobs = [(task, X[k], seeds[k]) + ((True,) if keep_jobs else ())
                     for k in range(len(X)) if reach[k][0]]
             if runner is not None:  # one at a time, as each row is reached (one arm)
                 results = (runner(rnd, k, X[k], seeds[k], plans[k]) for k in range(len(X))
@@ -720,6 +748,8 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
                     pts, cols = res.pop("subject_points", None), res.pop("subject_colors", None)
                     if keep:
                         opt.add_frames(x, res.pop("frame_points", None))
+                    elif twin:
+                        opt.add_sweep(x, pts, cols, res.pop("frame_points", None))
                     robot_s = res.pop("robot_s", None)
                     row.update(res)
                     row["robot_s"] = robot_seconds(plan, config) if robot_s is None else robot_s
@@ -758,7 +788,7 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
             pool.shutdown(cancel_futures=True)
     selected_by, model_score = "max_score", None
     if hasattr(opt, "recommend") and (getattr(opt.config, "noise_aware", False)
-                                      or isinstance(opt, ReplayOpt)):
+                                      or isinstance(opt, (ReplayOpt, TwinOpt))):
         # BO: the trajectory with the highest GP posterior mean, not the luckiest sweep
         k = opt.recommend()
         if k >= 0:
@@ -767,7 +797,8 @@ def optimize_sweep(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     return OptimizeResult(rows=rows, best=best_row, best_plan=best_plan, rounds=rnd,
                           converged_at=getattr(opt, "converged_at", None), clouds=clouds,
                           height_range_m=(lo, hi), config=config, selected_by=selected_by,
-                          model_score=model_score, replayed=getattr(opt, "virtual", None))
+                          model_score=model_score, replayed=getattr(opt, "virtual", None),
+                          twin=opt.summary() if twin else None)
 
 
 # -- the hardware rig ------------------------------------------------------------------
@@ -909,7 +940,9 @@ def plan_first_round(task: SweepTask, config: OptimizeConfig, reacher: Reacher,
     rounds = config.cem.n_epochs if config.optimizer == "cem" else (
         math.ceil(config.bo.budget / max(1, len(X))) if config.optimizer == "bo" else
         1 + math.ceil((config.replay.budget - len(X)) / config.replay.batch)
-        if config.optimizer == "replay" else 1)
+        if config.optimizer == "replay" else
+        1 + math.ceil((config.twin.budget - len(X)) / config.twin.candidates)
+        if config.optimizer == "twin" else 1)
     first_min = sum(r["robot_s"] for r in out) / 60.0
     return {"dry_run": True, "sent": 0, "optimizer": config.optimizer, "seed": config.seed,
             "round": 0, "sweeps": len(out), "permitted": n_ok,

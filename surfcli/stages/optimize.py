@@ -156,7 +156,11 @@ def run(run, config: Config) -> StageResult:
                      f"heights {task.height_range_m[0]:.3f}-{task.height_range_m[1]:.3f} m "
                      f"above the subject's top (z = {task.z_ref_m:.3f} m)")
         total = {"cem": cfg.cem.n_epochs * cfg.cem.n_agents, "bo": cfg.bo.budget,
-                 "replay": cfg.replay.budget}.get(optimizer)
+                 "replay": cfg.replay.budget, "twin": cfg.twin.budget}.get(optimizer)
+        top_view = (top_view_points(run, loc, base_T_scene)
+                    if optimizer == "twin" and cfg.twin.source == "top" else None)
+        # the twin's model scene is kept with the run (optimize/twin/, docs/scenes.md)
+        twin_dir = str(out / "twin") if optimizer == "twin" else None
         with console.progress("agents", total) as bar:
             def on_round(r, k):
                 bar.update(description=f"{'epoch' if optimizer == 'cem' else 'round'} {r}: "
@@ -164,14 +168,16 @@ def run(run, config: Config) -> StageResult:
             try:
                 if hw is None:
                     result = optimize_sweep(task, cfg, reacher, on_row=on_row,
-                                            on_round=on_round)
+                                            on_round=on_round, top_view=top_view,
+                                            twin_dir=twin_dir)
                 else:  # stop program on a signal or failure, partial sweep kept, arm closed
                     from surfcli.rig.hardware.session import hardware_session
 
                     with hardware_session(hw.rig, run, rec, "optimize") as session:
                         session.captures = hw.captures  # each sweep's capture is an output
                         result = optimize_sweep(task, cfg, reacher, on_row=on_row,
-                                                on_round=on_round, runner=hw)
+                                                on_round=on_round, runner=hw,
+                                                top_view=top_view, twin_dir=twin_dir)
             finally:
                 if lines:
                     rec.output(hist)
@@ -350,6 +356,31 @@ def dry_run_lines(plan) -> list[str]:
                    (f": {r['message']}" if r["message"] else ""))
         out += ["  " + c for c in r.get("commands", [])]
     return out
+
+
+def top_view_points(run, loc, base_T_scene):
+    """The twin model's input with ``source = top``: localize's subject cloud and every
+    point of the top-view frame it ran on (back-projected in the sensor's working range),
+    with colours, in the scene frame."""
+    from surfcli.errors import InputError
+    from surfcli.registration.composite import frame_points
+    from surfcli.runs import layout
+    from surfcli.runs.clouds import read_cloud
+    from surfcli.runs.frames import read_frame
+    from surfcli.rus.localize_frame import to_scene
+
+    path = run.path(layout.LOCALIZE_SUBJECT)
+    src = loc.get("source", {})
+    if not path.exists() or src.get("kind") != "capture" or not src.get("capture"):
+        raise InputError("optimize --optimizer twin with source 'top' needs localize's "
+                         "subject cloud of a capture", hint="use the twin source 'sweep'")
+    sub = read_cloud(path, min_points=10)
+    frames = sorted(run.capture_dir(src["capture"]).glob("frame_*.npz"))
+    if not frames:
+        raise InputError(f"capture {src['capture']!r} has no frame for the twin model")
+    f = read_frame(frames[0])  # depth 0: no measurement (frame_points keeps z > 0)
+    pts, col = frame_points(f.depth_m, f.color, f.K, f.base_T_cam, 2)
+    return (to_scene(sub.points, base_T_scene), sub.colors, to_scene(pts, base_T_scene), col)
 
 
 def _patient_surface(run, loc_base_T_scene, hw_base_T_scene):

@@ -33,6 +33,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 OUT = Path(os.environ.get("SWEEPS_TWIN_OUT", ROOT / "runs" / "sweeps_twin"))
 MANIFEST = ROOT / "recipes" / "sweeps_twin.csv"
+OUT_CAL = Path(os.environ.get("SWEEPS_TWIN_CAL_OUT", ROOT / "runs" / "sweeps_twin_calibrated"))
+MANIFEST_CAL = ROOT / "recipes" / "sweeps_twin_calibrated.csv"
 REFERENCE_CSV = ROOT / "runs" / "sweeps" / "results.csv"
 ABLATION_FILE = "twin_study.json"
 
@@ -46,9 +48,9 @@ def _body(path: Path) -> dict:
     return d.get("body", d)
 
 
-def batch() -> None:
+def batch(manifest: Path = MANIFEST, out: Path = OUT) -> None:
     surfcli = Path(sys.executable).with_name("surfcli")
-    subprocess.run([str(surfcli), "batch", str(MANIFEST), "--out", str(OUT), "--workers",
+    subprocess.run([str(surfcli), "batch", str(manifest), "--out", str(out), "--workers",
                     os.environ.get("WORKERS", "2"), "--resume"], check=False)
 
 
@@ -132,14 +134,15 @@ def table() -> list[dict]:
 
     ref, where = _reference()
     res = {}
-    p = OUT / "results.csv"
-    if p.exists():
-        res = {r["id"]: r for r in csv.DictReader(p.open())}
+    for p in (OUT / "results.csv", OUT_CAL / "results.csv"):
+        if p.exists():
+            res.update({r["id"]: r for r in csv.DictReader(p.open())})
     lines = ["| run | CEM 70 fresh | twin fresh | twin/CEM | robot sweeps | twin evaluations "
              "(CPU s) | twin top, 0 confirmations: fresh, /CEM | top-view model: fresh, /CEM "
-             "| model error mean / p95, mm | model half-width / height, mm |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    ratios, zero, topv, keys = [], [], [], []
+             "| calibrated material: fresh, /CEM | model error mean / p95, mm | model half-width / "
+             "height, mm |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    ratios, zero, topv, cal, keys = [], [], [], [], []
     for r in _rows():
         if not r["id"].endswith("-twin"):
             continue
@@ -161,6 +164,9 @@ def table() -> list[dict]:
         trow = res.get(f"{key}-twintop")
         tm = float(trow["reeval_score"]) if trow and trow["status"] == "ok" else math.nan
         topv.append(tm / ref[key])
+        crow = res.get(f"{key}-twincal")
+        cm = float(crow["reeval_score"]) if crow and crow["status"] == "ok" else math.nan
+        cal.append(cm / ref[key])
         geo = ab["geometry"] if ab else None
         s = tw["search"]
         md = tw["model"]
@@ -169,6 +175,7 @@ def table() -> list[dict]:
             f"{s['evaluations']} ({s['process_cpu_s']:.0f}) | "
             + (f"{z:.4f}, {z / ref[key] * 100:.1f} % | " if ab else "- | ")
             + (f"{tm:.4f}, {tm / ref[key] * 100:.1f} % | " if np.isfinite(tm) else "- | ")
+            + (f"{cm:.4f}, {cm / ref[key] * 100:.1f} % | " if np.isfinite(cm) else "- | ")
             + (f"{geo['truth_to_model_mean_m'] * 1000:.1f} / "
                f"{geo['truth_to_model_p95_m'] * 1000:.1f} | " if geo else "- | ")
             + f"{md['half_width_m_median'] * 1000:.1f} / {md['half_height_m_median'] * 1000:.1f}"
@@ -177,7 +184,7 @@ def table() -> list[dict]:
     if not ratios:
         return []
     ratios = np.array(ratios)
-    zero, topv = np.array(zero), np.array(topv)
+    zero, topv, cal = np.array(zero), np.array(topv), np.array(cal)
     c = TwinConfig()
 
     def summ(v):
@@ -204,13 +211,19 @@ def table() -> list[dict]:
              round(float(np.nanmean(topv)) * 100, 1) if np.isfinite(topv).any() else "not run",
              "unit": "%", "target": "-", "note": "the model from the top-view capture's "
              "localize subject instead of the first sweep (all 10 sweeps confirm): "
-             + summ(topv)}]
+             + summ(topv)},
+            {"name": "optimize.twin_calibrated_material_vs_cem70", "value":
+             round(float(np.nanmean(cal)) * 100, 1) if np.isfinite(cal).any() else "not run",
+             "unit": "%", "target": "-", "note": "the model's subject material chosen from a "
+             "grid by its render of the model sweep (TwinConfig.calibrate): " + summ(cal)}]
 
 
 def main(argv) -> None:
     what = argv[1] if len(argv) > 1 else "table"
     if what == "batch":
         batch()
+    elif what == "batch-calibrated":
+        batch(MANIFEST_CAL, OUT_CAL)
     elif what == "ablate":
         ablate()
     else:

@@ -9,5 +9,7 @@ set -euo pipefail
 export SWEEPS_TWIN_OUT=${1:-runs/sweeps_twin}
 PY=${PY:-.venv/bin/python}
 nice -n 10 "$PY" bench/sweeps_twin_study.py batch
+# the calibrated-material ablation on the five hardest runs (recipes/sweeps_twin_calibrated.csv)
+SWEEPS_TWIN_CAL_OUT=${2:-runs/sweeps_twin_calibrated} nice -n 10 "$PY" bench/sweeps_twin_study.py batch-calibrated
 nice -n 10 "$PY" bench/sweeps_twin_study.py ablate
-"$PY" bench/sweeps_twin_study.py table
+SWEEPS_TWIN_CAL_OUT=${2:-runs/sweeps_twin_calibrated} "$PY" bench/sweeps_twin_study.py table

@@ -54,6 +54,16 @@ def test_model_from_a_recorded_cylinder_sweep_has_its_radius(tmp_path, radius):
     r = np.hypot(m.vertices[up, 1], m.vertices[up, 2] - radius)
     inside = np.abs(m.vertices[up, 0]) < 0.14
     assert np.percentile(np.abs(r[inside] - radius), 95) < 0.003
+    # the calibration's statistics: samples on the true surface with 1 mm of depth noise
+    from surfcli.rus.twin import surface_samples
+
+    rng = np.random.default_rng(0)
+    th = rng.uniform(-1.2, 1.2, 5000)
+    x = rng.uniform(-0.1, 0.1, 5000)
+    rr = radius + rng.normal(0, 0.001, 5000)
+    pts = np.c_[x, rr * np.sin(th), radius + rr * np.cos(th)]
+    n, spread = surface_samples(m, pts)
+    assert n == 5000 and spread == pytest.approx(0.001, abs=0.0003)
     # a model scene the scene format loads back
     from surfcli.rig.sim.scene import load_scene, save_scene
     from surfcli.rus.twin import model_scene
@@ -123,7 +133,7 @@ def test_twin_config_checks():
 
     assert TwinConfig().budget == 10
     TwinConfig(budget=1, source="top")
-    for kw in ({"budget": 11}, {"budget": 1}, {"agents": 1}, {"grid_m": 0.0},
+    for kw in ({"calibrate": True, "source": "top"}, {"budget": 11}, {"budget": 1}, {"agents": 1}, {"grid_m": 0.0},
                {"min_distance": 1.0}, {"source": "mesh"}, {"candidates": 0}):
         with pytest.raises(InputError):
             TwinConfig(**kw)
@@ -137,3 +147,17 @@ def test_manifest_refuses_a_bad_twin_budget(tmp_path):
                  "a,study-optimize,cylinder,0,twin,12\n")
     with pytest.raises(InputError):
         read_manifest(m)
+
+
+def test_table_plane_under_flank_points():
+    """A table at z = 0.01 + 0.02 x with 1 mm noise, mixed with as many points of a
+    subject's flank above it, gives the table's plane within 1 mm / 0.5 %."""
+    from surfcli.rus.twin import fit_table_plane
+
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-0.3, 0.3, (2000, 2))
+    table = np.c_[xy, 0.01 + 0.02 * xy[:, 0] + rng.normal(0, 0.001, 2000)]
+    fl = rng.uniform(-0.3, 0.3, (2000, 2))
+    flank = np.c_[fl, rng.uniform(0.02, 0.15, 2000)]
+    c = fit_table_plane(np.concatenate([table, flank]))
+    assert abs(c[0] - 0.01) < 0.001 and abs(c[1] - 0.02) < 0.005 and abs(c[2]) < 0.005

@@ -49,6 +49,8 @@ from surfcli.rus.cem import CEM, CEMConfig
 from surfcli.rus.optimizer_bo import GP, BayesOpt, BOConfig
 
 SOURCES = ("sweep", "top")
+CALIBRATION_GRID = tuple((a, sp) for a in (0.5, 0.65, 0.8, 0.95) for sp in (0.0, 0.1, 0.2))
+"""(IR albedo, specularity) pairs the calibration chooses the subject's material from."""
 
 
 @dataclass
@@ -82,6 +84,11 @@ class TwinConfig:
     """Distinct best candidates of the model swept by the robot."""
     min_distance: float = 0.1
     """Two candidates are distinct when at least this far apart in the unit coefficient box."""
+    calibrate: bool = False
+    """``source = sweep``: choose the model's subject material (IR albedo, specularity) from
+    ``CALIBRATION_GRID`` so that the model's render of the model sweep matches the real one in
+    the samples on the subject's surface per sweep (dropouts) and their spread about it (depth
+    noise); False: the scene format's default material."""
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -93,6 +100,9 @@ class TwinConfig:
               and self.slice_m > 0 and self.step_m > 0 and self.gap_m > 0 and self.valley_m > 0
               and self.min_points >= 5 and 0.0005 <= self.grid_m <= 0.02
               and 0 <= self.min_distance < 1)
+        if self.calibrate and self.source != "sweep":
+            raise InputError("twin optimiser: calibrate needs source 'sweep' (the model "
+                             "sweep's frames)")
         if not ok:
             raise InputError("twin optimiser: need budget in 1 + (source sweep) .. 10, agents "
                              ">= 2, epochs >= 1, candidates >= 1, positive slice/step/gap/valley, "
@@ -189,17 +199,19 @@ def _section_field(comps, v: np.ndarray, h: np.ndarray) -> np.ndarray:
 
 
 def fit_table_plane(points: np.ndarray) -> np.ndarray:
-    """(c0, c1, c2) of ``z = c0 + c1 x + c2 y`` through ``points`` (least squares, the points
-    beyond 3 robust standard deviations of the residual dropped, twice)."""
+    """(c0, c1, c2) of ``z = c0 + c1 x + c2 y`` through ``points`` (least squares from the
+    lower half of the points, then the points within 3 robust standard deviations (at least
+    3 mm) of the plane, three times): the table under flank points the subject cluster
+    missed."""
     if len(points) < 10:
         raise NoAnswerError(f"twin model: {len(points)} table points around the subject")
-    keep = np.ones(len(points), bool)
+    keep = points[:, 2] <= np.median(points[:, 2])
     for _ in range(3):
         A = np.c_[np.ones(keep.sum()), points[keep, :2]]
         c, *_ = np.linalg.lstsq(A, points[keep, 2], rcond=None)
         res = points[:, 2] - np.c_[np.ones(len(points)), points[:, :2]] @ c
         s = 1.4826 * np.median(np.abs(res[keep] - np.median(res[keep]))) + 1e-4
-        keep = np.abs(res) <= 3 * s
+        keep = np.abs(res) <= max(3 * s, 0.003)
     return c
 
 
@@ -280,6 +292,13 @@ def build_model(subject: np.ndarray, subject_colors, around: np.ndarray, around_
         hv = ConvexHull(subject[:, :2]).vertices
         hull = subject[hv, :2]
     near = in_hull_xy(around[:, :2], hull, 0.20) & ~in_hull_xy(around[:, :2], hull, 0.02)
+    # and not under or beside a subject point (flanks outside the initial hull)
+    from scipy.spatial import cKDTree
+
+    idx = np.flatnonzero(near)
+    if len(idx):
+        d, _ = cKDTree(subject[:, :2]).query(around[idx, :2], distance_upper_bound=0.015)
+        near[idx[np.isfinite(d)]] = False
     plane = fit_table_plane(around[near])
     tcol = _colors01(around_colors, len(around))[near]
     table_color = np.median(tcol, axis=0) if len(tcol) else np.full(3, 0.6, np.float32)
@@ -356,7 +375,21 @@ def _mesh(m: SubjectModel, pts: np.ndarray, cols: np.ndarray, grid: float) -> No
     m.vertices, m.triangles, m.vertex_colors = v, t, cols[idx]
 
 
-def model_scene(m: SubjectModel, margin_m: float = 0.3):
+def surface_samples(m: SubjectModel, points: np.ndarray, band_m: float = 0.01
+                    ) -> tuple[int, float]:
+    """(count, spread) of a sweep's back-projected ``points`` (n, 3) on the model's subject
+    surface: those within ``band_m`` of it and 5 mm above the table, and the robust standard
+    deviation (1.4826 MAD, m) of their distance to it."""
+    _, _, h = m.to_path(points)
+    f = m.sdf(points)
+    on = (np.abs(f) < band_m) & (h > 0.005)
+    if on.sum() < 10:
+        return int(on.sum()), float("nan")
+    d = f[on]
+    return int(on.sum()), float(1.4826 * np.median(np.abs(d - np.median(d))))
+
+
+def model_scene(m: SubjectModel, margin_m: float = 0.3, material=None):
     """The model as a ``Scene``: the subject mesh and a flat table grid on the fitted plane
     (``margin_m`` beyond the subject's footprint)."""
     from surfcli.rig.sim.primitives import grid_mesh
@@ -368,7 +401,7 @@ def model_scene(m: SubjectModel, margin_m: float = 0.3):
     table = SceneMesh("table", "table", tv, tt, np.tile(m.table_color, (len(tv), 1)),
                       np.zeros(len(tv), np.int32), Material())
     skin = SceneMesh("subject", "subject", m.vertices, m.triangles, m.vertex_colors,
-                     np.ones(len(m.vertices), np.int32), Material())
+                     np.ones(len(m.vertices), np.int32), material or Material())
     return Scene("twin", [table, skin], {0: "table", 1: "subject"},
                  generator={"kind": "twin", "seed": 0, "params": m.summary()})
 
@@ -443,13 +476,56 @@ class TwinOpt:
                         self.task.start_xy, self.task.end_xy, c)
         folder = self.save_dir or tempfile.mkdtemp(prefix="surfcli-twin-")
         self._tmp = None if self.save_dir else folder
-        save_scene(model_scene(m), folder)
         self.model = m
+        material = self._calibrate(folder) if c.calibrate else None
+        save_scene(model_scene(m, material=material), folder)
         self.scene_dir = str(folder)
         self.record["model"] = m.summary() | {"source": c.source,
                                               "build_s": time.perf_counter() - t0,
                                               "build_cpu_s": time.process_time() - cpu0,
                                               "scene": self.save_dir}
+
+    def _calibrate(self, folder):
+        """The subject material of ``CALIBRATION_GRID`` whose render of the model sweep is
+        nearest the real model sweep in (samples on the surface, their spread), each as a
+        relative difference (``TwinConfig.calibrate``)."""
+        import dataclasses
+        from pathlib import Path
+
+        from surfcli.rig.sim.scene import Material, save_scene
+        from surfcli.rus import optimize
+
+        real = surface_samples(self.model, self.first_sweep[2])
+        x = self.model_sweep()
+        jobs, dirs = [], []
+        for i, (alb, spec) in enumerate(CALIBRATION_GRID):
+            d = Path(folder) / f".calibration_{i}"
+            save_scene(model_scene(self.model, material=Material(alb, 0.0, spec)), d)
+            dirs.append(d)
+            jobs.append((dataclasses.replace(self.task, scene_dir=str(d), rig="sim",
+                                             keep_points=0), x,
+                         int(np.random.SeedSequence([self.seed, 555, i]).generate_state(1)[0]),
+                         True))
+        try:
+            res = self.evaluate(jobs)
+        finally:
+            for d in dirs:
+                optimize._CACHE.pop(("scene", str(d)), None)
+                shutil.rmtree(d, ignore_errors=True)
+        rows = []
+        for (alb, spec), r in zip(CALIBRATION_GRID, res):
+            fp = r.get("frame_points") or []
+            n, sd = surface_samples(self.model, np.concatenate([p for p, _ in fp])) if fp \
+                else (0, float("nan"))
+            cost = ((n - real[0]) / max(real[0], 1)) ** 2 + ((sd - real[1]) / real[1]) ** 2
+            rows.append({"ir_albedo": alb, "specularity": spec, "samples": n, "spread_m": sd,
+                         "cost": float(cost) if np.isfinite(cost) else None})
+        ok = [r for r in rows if r["cost"] is not None]
+        best = min(ok, key=lambda r: r["cost"]) if ok else {"ir_albedo": 0.8, "specularity": 0.0}
+        self.record["calibration"] = {"real_samples": real[0], "real_spread_m": real[1],
+                                      "grid": rows, "chosen": [best["ir_albedo"],
+                                                               best["specularity"]]}
+        return Material(best["ir_albedo"], 0.0, best["specularity"])
 
     def _search(self) -> None:
         """CEM on the model, then the ``candidates`` best distinct evaluated points by GP
@@ -564,6 +640,7 @@ class TwinOpt:
             cand["real_sweeps"] = len(same)
             cand["real_mean"] = float(vals.mean()) if len(vals) else None
         out["robot_sweeps"] = len(self.y)
+        out["evaluations"] = self.twin_evals  # every sweep of the model: coeffs, seed, score
         return out
 
 

@@ -25,6 +25,7 @@ from surfcli.nbv import classification as cl
 from surfcli.nbv.detection import Detection, choose_wound, get_detector
 from surfcli.nbv.dplanes import (DPlane, DPlaneConfig, dplane_hypotheses, find_dplanes,
                                  invalidate_old, near_tree, retire_viewed)
+from surfcli.nbv.gain import GainConfig, GainPlanner
 from surfcli.nbv.hypotheses import (FrontierHypothesisConfig, Hypothesis, estimate_normals,
                                     frontier_hypotheses)
 from surfcli.nbv.occlusion import KnownScene, OcclusionConfig, ViewGuard
@@ -86,6 +87,9 @@ class NbvConfig:
     (``surfcli/nbv/unknown_space.py``)."""
     refine: RefineConfig = field(default_factory=RefineConfig)
     """Denser candidates around the best hypotheses (``planner.local_candidates``)."""
+    gain: GainConfig = field(default_factory=GainConfig)
+    """Next view by the coverage it is predicted to add on the surface estimate
+    (``surfcli/nbv/gain.py``) instead of Eq. 1."""
     max_pose_disagreement_m: float = 0.012
     """An alignment that moves a recording's camera farther than this from the arm's
     reported pose (relative to the first recording, which anchors the frame) is rejected
@@ -313,6 +317,12 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
     guard = ViewGuard(known)
     reach = guard.wrap(reach)   # below the support or inside the body: rejected first
     kn = known if cfg.occlusion.enabled else None
+    gp = GainPlanner(cfg.gain, cam, sensor, reach, rig.base_T_scene, cfg.occlusion, d_rec,
+                     cfg.planner.proximity_m) if cfg.gain.enabled else None
+
+    def gain_plan(prev: np.ndarray, hyps_: list[Hypothesis]) -> PlanResult:
+        return gp.plan(prev, np.stack([h.base_T_cam for h in hyps_]) if hyps_ else None)
+
     res = NbvResult([], [], None, None, np.zeros((0, 4, 4)), "", config=cfg.to_dict())
     recs: list[_Recording] = []
     positions: list[np.ndarray] = []
@@ -389,7 +399,8 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         sec: dict[str, float] = {}
         t0 = time.perf_counter()
         moved, blocked = False, []
-        for _attempt in range(cfg.max_blocked_retries + 1):
+        retries = cfg.gain.max_blocked_retries if gp is not None else cfg.max_blocked_retries
+        for _attempt in range(retries + 1):
             try:
                 rig.move_camera(next_T)
                 moved = True
@@ -403,9 +414,12 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
                     return finish("unreachable", f"the arm could not move to view {k}: "
                                   f"{exc.message}", "unreachable")
                 last = res.cycles[-1]
-                pl = plan_next_view(last.hypotheses, np.vstack([np.stack(positions)]
-                                                              + [np.stack(blocked)]),
-                                    reach, last_inputs, cam, cfg.planner, cfg.score)
+                prev_b = np.vstack([np.stack(positions)] + [np.stack(blocked)])
+                if gp is not None and gp.est is not None:
+                    pl = gain_plan(prev_b, last.hypotheses)
+                else:
+                    pl = plan_next_view(last.hypotheses, prev_b, reach, last_inputs, cam,
+                                        cfg.planner, cfg.score)
                 if pl.base_T_cam is None and cfg.unknown.enabled:
                     pl = _plan_unknown(recs, res.voi, rig.base_T_scene,
                                        np.vstack([np.stack(positions), np.stack(blocked)]),
@@ -423,7 +437,9 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         recs.append(rec)
         positions.append(frame.base_T_cam[:3, 3].copy())
         n_pts = _points_in_volume(frame, res.voi)
-        predicted = None if k == 0 or plan is None or plan.chosen < 0 or not res.cycles \
+        predicted = plan.counts.get("predicted_gain") if k and plan is not None \
+            and "predicted_gain" in plan.counts \
+            else None if k == 0 or plan is None or plan.chosen < 0 or not res.cycles \
             else int(res.cycles[-1].hypotheses[plan.chosen].n_visible) \
             if plan.chosen < len(res.cycles[-1].hypotheses) else None
         if n_pts < cfg.occlusion.min_view_points:
@@ -453,8 +469,11 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
                 hyps_prev = [first]
             else:
                 hyps_prev = next(c for c in reversed(res.cycles) if not c.empty).hypotheses
-                pl = plan_next_view(hyps_prev, np.stack(positions), reach, last_inputs, cam,
-                                    cfg.planner, cfg.score)
+                if gp is not None and gp.est is not None:
+                    pl = gain_plan(np.stack(positions), hyps_prev)
+                else:
+                    pl = plan_next_view(hyps_prev, np.stack(positions), reach, last_inputs,
+                                        cam, cfg.planner, cfg.score)
             cyc.plan, cyc.hypotheses = pl, hyps_prev
             if on_cycle:
                 on_cycle(cyc)
@@ -583,7 +602,12 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         # -- recording position (§5.6) -------------------------------------------------------
         t0 = time.perf_counter()
         plan = None
-        if k + 1 < cfg.max_views:
+        if k + 1 < cfg.max_views and gp is not None:
+            used = [r for r in recs if not r.empty]
+            gp.update([(r.frame, r.pose) for r in used], np.stack([r.pose for r in used]),
+                      res.voi)
+            plan = gain_plan(np.stack(positions), hyps)
+        elif k + 1 < cfg.max_views:
             pcfg = PlannerConfig(**{**asdict(cfg.planner),
                                     "min_visible": int(cfg.min_gain_ratio * best_nv)})
             plan = plan_next_view(hyps, np.stack(positions), reach, inputs, cam, pcfg,
@@ -614,6 +638,8 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             f"{len(dplanes)} DPlanes ({len(retired_planes)} retired), {len(hyps)} hypotheses")
         if plan is None:
             return finish("max views")
+        if plan.base_T_cam is None and gp is not None:
+            return finish(plan.why)
         if plan.base_T_cam is None:
             stop = "complete" if not hyps else "unreachable"
             return finish(stop if stop == "complete" else "no reachable hypothesis")

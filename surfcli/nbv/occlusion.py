@@ -123,6 +123,13 @@ class KnownScene:
                                          c.join_rel) for f, T in frames_and_poses]
         self._rc = None
 
+    def add_meshes(self, meshes) -> None:
+        """More occluders: (vertices (n, 3), triangles (m, 3)) pairs in the base frame, kept
+        until the next ``set_recordings``."""
+        self._meshes = self._meshes + [(np.asarray(v, np.float32), np.asarray(t, np.uint32))
+                                       for v, t in meshes]
+        self._rc = None
+
     def _scene(self):
         import open3d as o3d
 

@@ -121,11 +121,12 @@ def test_gain_planner_chooses_the_view_of_the_hidden_face_and_stops():
 
 def test_completion_samples_and_unknown_mesh_of_a_half_carved_box():
     """A 4 x 5 x 6 map, the top 3 layers free, the bottom 3 unknown: the completion is the
-    4 x 5 unknown cells under the free space, normals +z; the unknown boundary mesh is the
+    4 x 5 unknown cells under the free space, normals +z (with the cameras above, only
+    those under a recorded cell); the unknown boundary mesh is the
     interface (20 quads) and the unknown block's outer faces (bottom 20, sides 2 (4 + 5) 3
     = 54): 94 quads, 188 triangles, all inside the box."""
     from surfcli.nbv.gain import completion_samples, unknown_mesh
-    from surfcli.nbv.unknown_space import FREE, VoxelMap
+    from surfcli.nbv.unknown_space import FREE, OCCUPIED, VoxelMap
     from surfcli.nbv.voi import OrientedBox
 
     box = OrientedBox(np.array([0.1, 0.2, 0.3]), np.eye(3), np.array([0.02, 0.025, 0.03]))
@@ -135,6 +136,13 @@ def test_completion_samples_and_unknown_mesh_of_a_half_carved_box():
     C, N = completion_samples(vm)
     assert len(C) == 20
     assert np.allclose(C[:, 2], 0.3 - 0.005) and np.allclose(N, [0, 0, 1])
+    # a recorded rim over the first two rows (top layer occupied there): with the
+    # cameras above, only the 2 x 5 cells under it are completion; from below, none
+    vm.state[:2, :, 5] = OCCUPIED
+    assert len(completion_samples(vm)[0]) == 20
+    C, _ = completion_samples(vm, up=np.array([0.0, 0, 1]))
+    assert len(C) == 10 and np.all(C[:, 0] < 0.1)
+    assert len(completion_samples(vm, up=np.array([0.0, 0, -1]))[0]) == 0
     V, T = unknown_mesh(vm)
     assert len(T) == 2 * 94
     assert np.all(V >= box.centre - box.half_size - 1e-6)

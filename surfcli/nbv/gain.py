@@ -16,9 +16,11 @@ The estimate (``build_estimate``), in the volume of interest grown laterally by
   1 mm-fused points); two-sided, as the oracle's (the ray cast decides the side);
 - **completion samples**: the unknown cells of the recordings' voxel map
   (``unknown_space.VoxelMap``, carved by the recordings' rays) that border free space and
-  no occupied cell: the nearest place the unrecorded surface can be (under a rim, behind a
-  wall); one-sided, the normal pointing into the free space next to it (the gradient of
-  the free-cell indicator).
+  no occupied cell and have a recorded (occupied) cell above them: the nearest place the
+  unrecorded surface under a rim or a flap can be; one-sided, the normal pointing into
+  the free space next to it (the gradient of the free-cell indicator). Unknown space
+  with nothing recorded above it (beside the body, in the margin) is not completed: on the
+  venous ulcer it drew a third view from the side for skin outside the wound.
 
 Visibility of a sample from a camera pose (``predicted_visible``), the oracle's
 (``evaluation.views_see``) with the estimate in place of the scene: inside the frustum,
@@ -46,7 +48,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surfcli.nbv.unknown_space import FREE, UNKNOWN, UnknownSpaceConfig, VoxelMap, build_map
+from surfcli.nbv.unknown_space import (FREE, OCCUPIED, UNKNOWN, UnknownSpaceConfig, VoxelMap,
+                                       build_map)
 from surfcli.nbv.voi import OrientedBox
 
 
@@ -70,10 +73,10 @@ class GainConfig:
     space, of which the border is only the part nearest to free space."""
     ray_stride_px: int = 3
     """Pixel stride of the rays that carve the voxel map."""
-    min_gain_share: float = 0.04
-    """Stop when the best candidate's predicted gain is below this share of the volume of
-    interest's opening (its lateral area, in cells of ``voxel_m``): the wound's scale, not
-    the estimate's, which grows with the skin in the margin."""
+    min_gain_share: float = 0.03
+    """Stop when the best candidate's predicted gain is below this share of the estimate's
+    (weighted) samples: with ``wound_only`` the wound's recorded surface and its
+    completion."""
     refine_top: int = 5
     """Candidates (best gain first) that get ``planner.local_candidates`` around them."""
     lookahead: int = 1
@@ -84,6 +87,13 @@ class GainConfig:
     optimum). Measured on wound-pressure seed 0 (docs/nbv.md): no better than greedy, so
     1 by default."""
     lookahead_top: int = 48
+    wound_only: bool = True
+    """Recorded samples count only where the detector's colour mask (``ColorDetector.
+    mask``) marks most of their points wound tissue: the coverage sought is the wound's;
+    the skin around it stays in the estimate as an occluder (the recordings' meshes). On
+    the venous ulcer (on a leg) the skin at the volume's sides, seen at grazing incidence,
+    otherwise drew two or three more views after the one that saw all the wound. Detectors
+    without a mask (ONNX): every sample counts."""
     hypotheses: bool = True
     """Also score Filko's hypothesis poses (frontier, DPlane) as candidates."""
     end_tolerance_m: float = 0.0045
@@ -117,14 +127,15 @@ class SurfaceEstimate:
 
 
 def _cell_means(P: np.ndarray, box: OrientedBox, voxel_m: float) -> np.ndarray:
-    """One point per occupied ``voxel_m`` cell of ``box``'s frame: the mean of its points."""
+    """One row per occupied ``voxel_m`` cell of ``box``'s frame (cells keyed by the first
+    three columns of ``P`` (n, d), a position): the mean of its rows."""
     if not len(P):
-        return np.zeros((0, 3))
-    ijk = np.floor(box.local(P) / voxel_m).astype(np.int64)
+        return np.zeros((0, P.shape[1]))
+    ijk = np.floor(box.local(P[:, :3]) / voxel_m).astype(np.int64)
     _, inv, cnt = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
     inv = inv.ravel()
-    out = np.zeros((len(cnt), 3))
-    for a in range(3):
+    out = np.zeros((len(cnt), P.shape[1]))
+    for a in range(P.shape[1]):
         out[:, a] = np.bincount(inv, weights=P[:, a], minlength=len(cnt)) / cnt
     return out
 
@@ -136,11 +147,26 @@ def grown_box(voi: OrientedBox, margin_m: float) -> OrientedBox:
     return OrientedBox(np.asarray(voi.centre, float), np.asarray(voi.axes, float), half)
 
 
-def completion_samples(vm: VoxelMap) -> tuple[np.ndarray, np.ndarray]:
+def completion_samples(vm: VoxelMap, up: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """Centres (m, 3) and unit normals (m, 3) (base frame) of the unknown cells of ``vm``
     that border free space and no occupied cell (``VoxelMap.unknown_near_frontier``); the
-    normal is the gradient of the free-cell indicator (toward the free space)."""
+    normal is the gradient of the free-cell indicator (toward the free space). With ``up``
+    (3,) (base frame, toward the cameras), only cells with an occupied cell above them in
+    their column of the grid's third axis: what lies under something recorded (a rim, a
+    flap); unknown space with nothing recorded over it is beside the body, not in the
+    wound."""
     cells = vm.unknown_near_frontier()
+    if up is not None and len(cells):
+        occ = vm.state == OCCUPIED
+        if float(np.dot(np.asarray(vm.box.axes, float)[:, 2], up)) < 0:
+            occ = occ[:, :, ::-1]
+        # strictly above: occupied at a larger third index
+        above = np.flip(np.logical_or.accumulate(np.flip(occ, axis=2), axis=2), axis=2)
+        above = np.concatenate((above[:, :, 1:], np.zeros_like(above[:, :, :1])), axis=2)
+        if float(np.dot(np.asarray(vm.box.axes, float)[:, 2], up)) < 0:
+            above = above[:, :, ::-1]
+        cells = cells[above[cells[:, 0], cells[:, 1], cells[:, 2]]]
     if not len(cells):
         return np.zeros((0, 3)), np.zeros((0, 3))
     free = (vm.state == FREE).astype(np.float32)
@@ -188,28 +214,40 @@ def unknown_mesh(vm: VoxelMap) -> tuple[np.ndarray, np.ndarray]:
     return V.astype(np.float32), T.astype(np.uint32)
 
 
-def _recorded_points(frames_and_poses, box: OrientedBox) -> np.ndarray:
+def _recorded_points(frames_and_poses, box: OrientedBox, wound_mask=None) -> np.ndarray:
+    """(n, 4): the recordings' points in ``box`` (base frame) and 1.0 where
+    ``wound_mask(colour image)`` marks the pixel wound tissue (all 1.0 without it)."""
     P = []
     for f, T in frames_and_poses:
         p, _ = f.points_cam()
         if not len(p):
             continue
         p = np.asarray(p, float) @ T[:3, :3].T + T[:3, 3]
-        P.append(p[box.contains(p)])
-    return np.concatenate(P) if P else np.zeros((0, 3))
+        w = np.ones(len(p))
+        if wound_mask is not None:
+            valid = f.valid() if hasattr(f, "valid") else f.depth_m > 0
+            v, u = np.nonzero(valid)
+            w = wound_mask(f.color)[v, u].astype(float)
+        m = box.contains(p)
+        P.append(np.column_stack((p[m], w[m])))
+    return np.concatenate(P) if P else np.zeros((0, 4))
 
 
-def build_estimate(frames_and_poses, voi: OrientedBox, config: GainConfig | None = None
-                   ) -> tuple[SurfaceEstimate, VoxelMap]:
+def build_estimate(frames_and_poses, voi: OrientedBox, config: GainConfig | None = None,
+                   wound_mask=None) -> tuple[SurfaceEstimate, VoxelMap]:
     """The surface estimate of the module docstring from (frame, base_T_cam) pairs of the
-    recordings (aligned poses) and the volume of interest; and the voxel map it used."""
+    recordings (aligned poses) and the volume of interest; and the voxel map it used.
+    ``wound_mask``: colour image (h, w, 3) -> (h, w) bool wound tissue (the detector's);
+    with it only the recorded samples whose points are mostly wound tissue are kept."""
     from surfcli.nbv.hypotheses import estimate_normals
 
     c = config or GainConfig()
     box = grown_box(voi, c.margin_m)
-    P = _recorded_points(frames_and_poses, box)
+    P = _recorded_points(frames_and_poses, box, wound_mask)
     fine = _cell_means(P, box, 0.001)
     S = _cell_means(fine, box, c.voxel_m)
+    S = S[S[:, 3] > 0.5, :3]
+    fine = fine[:, :3]
     if len(S) >= 3:
         N = estimate_normals(fine, S, np.tile(voi.centre + 1.0 * voi.axes[:, 2], (len(S), 1)))
     else:
@@ -218,7 +256,9 @@ def build_estimate(frames_and_poses, voi: OrientedBox, config: GainConfig | None
                                                              margin_m=c.margin_m,
                                                              ray_stride_px=c.ray_stride_px))
     if c.completion:
-        C, CN = completion_samples(vm)
+        cams = np.array([T[:3, 3] for _, T in frames_and_poses]).reshape(-1, 3)
+        up = cams.mean(axis=0) - voi.centre if len(cams) else None
+        C, CN = completion_samples(vm, up)
     else:
         C, CN = np.zeros((0, 3)), np.zeros((0, 3))
     est = SurfaceEstimate(np.vstack((S, C)), np.vstack((N, CN)),
@@ -326,6 +366,8 @@ class GainPlanner:
         self.occluder = None
         self.voi = None
         self._hemi = None
+        self.wound_mask = None
+        """colour image -> (h, w) bool wound tissue (the detector's ``mask``), or None."""
 
     def update(self, frames_and_poses, poses: np.ndarray, voi: OrientedBox) -> dict:
         """Rebuild the estimate from the recordings (frame, aligned base_T_cam) and mark what
@@ -333,7 +375,8 @@ class GainPlanner:
         from surfcli.nbv.occlusion import KnownScene
 
         self.voi = voi
-        est, vm = build_estimate(frames_and_poses, voi, self.cfg)
+        est, vm = build_estimate(frames_and_poses, voi, self.cfg,
+                                 self.wound_mask if self.cfg.wound_only else None)
         occ = KnownScene(self.base_T_scene, None, self.occ_cfg)
         occ.set_recordings(frames_and_poses)
         occ.add_meshes([unknown_mesh(vm)])
@@ -387,7 +430,7 @@ class GainPlanner:
                                          local_candidates)
 
         if self.est is None or not len(self.est):
-            return PlanResult(None, -1, False, "predicted gain: no surface estimate", 0, 0,
+            return PlanResult(None, -1, False, "no surface estimate to plan on", 0, 0,
                               {"predicted_gain": 0})
         if self._hemi is None:   # the reachable hemisphere does not change within a run
             self._hemi = hemisphere_candidates(self.voi.centre, self.base_T_scene[:3, 2],
@@ -412,26 +455,26 @@ class GainPlanner:
                 if len(L):
                     T = np.concatenate((T, L))
                     g = np.concatenate((g, self._gain(L)))
-        opening = 4.0 * float(self.voi.half_size[0] * self.voi.half_size[1]) \
-            / self.cfg.voxel_m ** 2
-        need = self.cfg.min_gain_share * opening
+        w = np.where(self.est.completion, self.cfg.completion_weight, 1.0)
+        total = float(w.sum())
+        need = self.cfg.min_gain_share * total
         counts = {"candidates": int(len(T)), "refined": int(len(T) - n_first),
                   "samples": int(len(self.est)), "covered": int(self.covered.sum()),
                   "completion": int(self.est.completion.sum())}
         if not len(T):
             counts["predicted_gain"] = 0
-            return PlanResult(None, -1, False, "predicted gain: no reachable candidate clear "
-                              "of earlier recordings", 0, 0, counts)
+            return PlanResult(None, -1, False, "no reachable candidate view clear of earlier "
+                              "recordings", 0, 0, counts)
         j = int(np.argmax(g))
         if self.cfg.lookahead >= 2 and len(T) >= 2 and g[j] > 0:
             j, pair = self._pair_first(T, g)
             counts["pair_gain"] = int(round(pair))
         counts["predicted_gain"] = int(max(g[j], 0))
-        share = max(g[j], 0) / max(opening, 1.0)
+        share = max(g[j], 0) / max(total, 1.0)
         if g[j] < max(need, 1e-9):
-            return PlanResult(None, -1, False, f"predicted gain {share:.1%} of the opening "
+            return PlanResult(None, -1, False, f"predicted gain {share:.1%} of the estimate "
                               f"(< {self.cfg.min_gain_share:.0%})", len(T), 0, counts)
-        return PlanResult(T[j].copy(), -1, False, f"predicted gain {g[j]:.0f} cells "
-                          f"({share:.1%} of the opening; {len(self.est)} estimated surface "
-                          f"samples, {int(self.covered.sum())} covered; {len(T)} candidates)",
+        return PlanResult(T[j].copy(), -1, False, f"predicted gain {g[j]:.0f} ({share:.1%} "
+                          f"of the estimate's {len(self.est)} samples, "
+                          f"{int(self.covered.sum())} covered; {len(T)} candidates)",
                           len(T), 0, counts)

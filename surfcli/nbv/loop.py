@@ -360,6 +360,8 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
 
     # -- 1. survey and detection (§5.1) ------------------------------------------------------
     detector = get_detector(cfg.detector, cfg.detector_model)
+    if gp is not None:
+        gp.wound_mask = getattr(detector, "mask", None)
     S = _survey_poses(rig, cfg)
     ok, _ = reach.check(S)
     if not ok.any():
@@ -639,7 +641,11 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         if plan is None:
             return finish("max views")
         if plan.base_T_cam is None and gp is not None:
-            return finish(plan.why)
+            # below the gain threshold: as complete as the candidate views can make it (the
+            # end-of-run audit may still say what stayed unseen); no candidate at all: none
+            # reachable
+            return finish("complete" if plan.why.startswith("predicted gain ")
+                          else "no reachable hypothesis")
         if plan.base_T_cam is None:
             stop = "complete" if not hyps else "unreachable"
             return finish(stop if stop == "complete" else "no reachable hypothesis")

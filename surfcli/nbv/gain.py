@@ -73,10 +73,10 @@ class GainConfig:
     space, of which the border is only the part nearest to free space."""
     ray_stride_px: int = 3
     """Pixel stride of the rays that carve the voxel map."""
-    min_gain_share: float = 0.03
-    """Stop when the best candidate's predicted gain is below this share of the estimate's
-    (weighted) samples: with ``wound_only`` the wound's recorded surface and its
-    completion."""
+    min_gain_share: float = 0.04
+    """Stop when the chosen view's predicted gain on the counted samples (with
+    ``wound_only``: the recorded wound tissue and the completion) is below this share of
+    their (weighted) total."""
     refine_top: int = 5
     """Candidates (best gain first) that get ``planner.local_candidates`` around them."""
     lookahead: int = 1
@@ -88,12 +88,14 @@ class GainConfig:
     1 by default."""
     lookahead_top: int = 48
     wound_only: bool = True
-    """Recorded samples count only where the detector's colour mask (``ColorDetector.
-    mask``) marks most of their points wound tissue: the coverage sought is the wound's;
-    the skin around it stays in the estimate as an occluder (the recordings' meshes). On
-    the venous ulcer (on a leg) the skin at the volume's sides, seen at grazing incidence,
-    otherwise drew two or three more views after the one that saw all the wound. Detectors
-    without a mask (ONNX): every sample counts."""
+    """The stop rule counts only the recorded samples that the detector's colour mask
+    (``ColorDetector.mask``) marks wound tissue (most of their points), and the completion:
+    the coverage sought is the wound's. The choice of view still counts every sample
+    (measured: choosing by the wound samples alone took a poorer second view on
+    wound-pressure seed 0, 56.0 against 63.7 % on the oracle's visibility). On the venous
+    ulcer (on a leg) the skin at the volume's sides, seen at grazing incidence, otherwise
+    drew two or three more views after the one that saw all the wound. Detectors without a
+    mask (ONNX): every sample counts."""
     hypotheses: bool = True
     """Also score Filko's hypothesis poses (frontier, DPlane) as candidates."""
     end_tolerance_m: float = 0.0045
@@ -115,12 +117,15 @@ class SurfaceEstimate:
     points, normals : (n, 3) float
     two_sided : (n,) bool (recorded samples; completion samples face the free space)
     completion : (n,) bool (from unknown space, not recorded)
+    wound : (n,) bool or None: the samples the stop rule counts (recorded wound tissue and
+        the completion); None: all
     """
 
     points: np.ndarray
     normals: np.ndarray
     two_sided: np.ndarray
     completion: np.ndarray
+    wound: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.points)
@@ -238,7 +243,8 @@ def build_estimate(frames_and_poses, voi: OrientedBox, config: GainConfig | None
     """The surface estimate of the module docstring from (frame, base_T_cam) pairs of the
     recordings (aligned poses) and the volume of interest; and the voxel map it used.
     ``wound_mask``: colour image (h, w, 3) -> (h, w) bool wound tissue (the detector's);
-    with it only the recorded samples whose points are mostly wound tissue are kept."""
+    with it the recorded samples whose points are mostly wound tissue are flagged
+    (``SurfaceEstimate.wound``)."""
     from surfcli.nbv.hypotheses import estimate_normals
 
     c = config or GainConfig()
@@ -246,12 +252,13 @@ def build_estimate(frames_and_poses, voi: OrientedBox, config: GainConfig | None
     P = _recorded_points(frames_and_poses, box, wound_mask)
     fine = _cell_means(P, box, 0.001)
     S = _cell_means(fine, box, c.voxel_m)
-    S = S[S[:, 3] > 0.5, :3]
+    is_wound = S[:, 3] > 0.5
+    S = S[:, :3]
     fine = fine[:, :3]
     if len(S) >= 3:
         N = estimate_normals(fine, S, np.tile(voi.centre + 1.0 * voi.axes[:, 2], (len(S), 1)))
     else:
-        S, N = np.zeros((0, 3)), np.zeros((0, 3))
+        S, N, is_wound = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, bool)
     vm = build_map(frames_and_poses, voi, UnknownSpaceConfig(voxel_m=c.voxel_m,
                                                              margin_m=c.margin_m,
                                                              ray_stride_px=c.ray_stride_px))
@@ -263,7 +270,9 @@ def build_estimate(frames_and_poses, voi: OrientedBox, config: GainConfig | None
         C, CN = np.zeros((0, 3)), np.zeros((0, 3))
     est = SurfaceEstimate(np.vstack((S, C)), np.vstack((N, CN)),
                           np.r_[np.ones(len(S), bool), np.zeros(len(C), bool)],
-                          np.r_[np.zeros(len(S), bool), np.ones(len(C), bool)])
+                          np.r_[np.zeros(len(S), bool), np.ones(len(C), bool)],
+                          None if wound_mask is None else
+                          np.r_[is_wound, np.ones(len(C), bool)])
     return est, vm
 
 
@@ -456,7 +465,8 @@ class GainPlanner:
                     T = np.concatenate((T, L))
                     g = np.concatenate((g, self._gain(L)))
         w = np.where(self.est.completion, self.cfg.completion_weight, 1.0)
-        total = float(w.sum())
+        counted = np.ones(len(self.est), bool) if self.est.wound is None else self.est.wound
+        total = float(w[counted].sum())
         need = self.cfg.min_gain_share * total
         counts = {"candidates": int(len(T)), "refined": int(len(T) - n_first),
                   "samples": int(len(self.est)), "covered": int(self.covered.sum()),
@@ -469,12 +479,18 @@ class GainPlanner:
         if self.cfg.lookahead >= 2 and len(T) >= 2 and g[j] > 0:
             j, pair = self._pair_first(T, g)
             counts["pair_gain"] = int(round(pair))
+        gw = max(g[j], 0.0)
+        if self.est.wound is not None and g[j] > 0:   # the chosen view's wound part
+            v = predicted_visible(T[j:j + 1], self.est, self.cam, self.incidence,
+                                  self.occluder, self.baseline, self.cfg.end_tolerance_m)[0]
+            gw = float(w[v & ~self.covered & counted].sum())
         counts["predicted_gain"] = int(max(g[j], 0))
-        share = max(g[j], 0) / max(total, 1.0)
-        if g[j] < max(need, 1e-9):
+        counts["predicted_wound_gain"] = int(round(gw))
+        share = gw / max(total, 1.0)
+        if gw < max(need, 1e-9):
             return PlanResult(None, -1, False, f"predicted gain {share:.1%} of the estimate "
                               f"(< {self.cfg.min_gain_share:.0%})", len(T), 0, counts)
-        return PlanResult(T[j].copy(), -1, False, f"predicted gain {g[j]:.0f} ({share:.1%} "
-                          f"of the estimate's {len(self.est)} samples, "
+        return PlanResult(T[j].copy(), -1, False, f"predicted gain {g[j]:.0f}, of the wound "
+                          f"{gw:.0f} ({share:.1%} of its {total:.0f}; {len(self.est)} samples, "
                           f"{int(self.covered.sum())} covered; {len(T)} candidates)",
                           len(T), 0, counts)

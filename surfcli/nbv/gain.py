@@ -67,6 +67,13 @@ class GainConfig:
     completion: bool = True
     """Add the unknown cells bordering free space as predicted surface; False: the
     recorded surface only."""
+    completion_under_recorded: bool = True
+    """Complete only unknown cells with a recorded cell above them (``completion_samples``
+    with ``up``). Measured (docs/nbv.md): needed on the venous ulcer (without it, unknown
+    space beside the leg in the margin drew a third and fourth view), but on
+    wound-pressure seed 0 it is what made the second view poorer (56.7 against 63.7 % on
+    the oracle's visibility): cells of the hidden walls without a recorded cell straight
+    above them are dropped too."""
     completion_weight: float = 2.0
     """Weight of a completion sample in the gain (a recorded sample weighs 1): a completion
     cell stands for the unrecorded surface somewhere behind the border of the unknown
@@ -264,7 +271,8 @@ def build_estimate(frames_and_poses, voi: OrientedBox, config: GainConfig | None
                                                              ray_stride_px=c.ray_stride_px))
     if c.completion:
         cams = np.array([T[:3, 3] for _, T in frames_and_poses]).reshape(-1, 3)
-        up = cams.mean(axis=0) - voi.centre if len(cams) else None
+        up = cams.mean(axis=0) - voi.centre \
+            if len(cams) and c.completion_under_recorded else None
         C, CN = completion_samples(vm, up)
     else:
         C, CN = np.zeros((0, 3)), np.zeros((0, 3))

@@ -16,11 +16,10 @@ The estimate (``build_estimate``), in the volume of interest grown laterally by
   1 mm-fused points); two-sided, as the oracle's (the ray cast decides the side);
 - **completion samples**: the unknown cells of the recordings' voxel map
   (``unknown_space.VoxelMap``, carved by the recordings' rays) that border free space and
-  no occupied cell and have a recorded (occupied) cell above them: the nearest place the
-  unrecorded surface under a rim or a flap can be; one-sided, the normal pointing into
-  the free space next to it (the gradient of the free-cell indicator). Unknown space
-  with nothing recorded above it (beside the body, in the margin) is not completed: on the
-  venous ulcer it drew a third view from the side for skin outside the wound.
+  no occupied cell (with ``completion_under_recorded``, only those with a recorded cell
+  above them): the nearest place the unrecorded surface under a rim or behind a wall can
+  be; one-sided, the normal pointing into the free space next to it (the gradient of the
+  free-cell indicator).
 
 Visibility of a sample from a camera pose (``predicted_visible``), the oracle's
 (``evaluation.views_see``) with the estimate in place of the scene: inside the frustum,
@@ -67,13 +66,13 @@ class GainConfig:
     completion: bool = True
     """Add the unknown cells bordering free space as predicted surface; False: the
     recorded surface only."""
-    completion_under_recorded: bool = True
+    completion_under_recorded: bool = False
     """Complete only unknown cells with a recorded cell above them (``completion_samples``
-    with ``up``). Measured (docs/nbv.md): needed on the venous ulcer (without it, unknown
-    space beside the leg in the margin drew a third and fourth view), but on
-    wound-pressure seed 0 it is what made the second view poorer (56.7 against 63.7 % on
-    the oracle's visibility): cells of the hidden walls without a recorded cell straight
-    above them are dropped too."""
+    with ``up``). Off: measured (docs/nbv.md, variants C and D) it made the second view on
+    wound-pressure poorer (56.6-57.3 against 63.7-66.6 % on the oracle's visibility, seeds
+    0-2): cells of the hidden walls without a recorded cell straight above them are dropped
+    too. The venous ulcer's extra views from the margin's unknown space, which it was for,
+    the wound-only stop (``wound_only``) prevents without it (2 views on seed 0)."""
     completion_weight: float = 2.0
     """Weight of a completion sample in the gain (a recorded sample weighs 1): a completion
     cell stands for the unrecorded surface somewhere behind the border of the unknown

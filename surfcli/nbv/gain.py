@@ -68,11 +68,12 @@ class GainConfig:
     recorded surface only."""
     completion_under_recorded: bool = False
     """Complete only unknown cells with a recorded cell above them (``completion_samples``
-    with ``up``). Off: measured (docs/nbv.md, variants C and D) it made the second view on
-    wound-pressure poorer (56.6-57.3 against 63.7-66.6 % on the oracle's visibility, seeds
-    0-2): cells of the hidden walls without a recorded cell straight above them are dropped
-    too. The venous ulcer's extra views from the margin's unknown space, which it was for,
-    the wound-only stop (``wound_only``) prevents without it (2 views on seed 0)."""
+    with ``up``). A trade-off, measured (docs/nbv.md, variants C and D): on, the venous
+    ulcer takes 2 views (unknown space beside the leg in the margin is not completed);
+    off, it takes 3 on seeds 1-2 (the oracle needs 1), but on wound-pressure the second
+    view is better (63.7-66.6 against 56.6-57.3 % on the oracle's visibility, seeds 0-2:
+    with the rule, cells of the hidden walls without a recorded cell straight above them
+    are dropped too). Off, as the pressure ulcer is where the view choice matters."""
     completion_weight: float = 2.0
     """Weight of a completion sample in the gain (a recorded sample weighs 1): a completion
     cell stands for the unrecorded surface somewhere behind the border of the unknown

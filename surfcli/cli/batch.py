@@ -19,7 +19,6 @@ from surfcli.jobs.batch import BatchOptions
 @field_option(BatchOptions, "threads_per_worker", "--threads-per-worker", type=int)
 @field_option(BatchOptions, "retries", "--retries", type=int)
 @field_option(BatchOptions, "resume", "--resume", is_flag=True)
-@field_option(BatchOptions, "pin", "--pin/--no-pin")
 @json_option
 def batch(manifest, out, workers, scheduler, as_json, **options) -> None:
     """Run every row of MANIFEST (CSV or Parquet, one task per row) in its own run

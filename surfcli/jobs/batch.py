@@ -781,11 +781,6 @@ class BatchOptions:
     resume: bool = False
     """Continue a batch in OUT: skip rows that succeeded with the same inputs and
     parameters, run the rest."""
-    pin: bool = True
-    """When the local cluster's workers x threads are exactly this machine's cores, give
-    each worker its own cores (every thread pinned; the ray casting's thread pool then
-    starts one thread per core it owns). --no-pin leaves placement to the OS, e.g. when
-    other work shares the machine."""
 
 
 def check_out(out: Path, resume: bool) -> None:
@@ -944,8 +939,8 @@ def _run_dask(todo, out, opts, results, checkpoint) -> None:
     client, cluster = open_client(opts)
     try:
         # a local cluster that fills the machine: each worker owns its cores (threadcap)
-        cores = core_sets(opts.workers, opts.threads_per_worker) \
-            if cluster is not None and opts.pin else None
+        cores = core_sets(opts.workers, opts.threads_per_worker) if cluster is not None \
+            else None
         client.register_plugin(ThreadCap(opts.threads_per_worker, cores),
                                name=ThreadCap.name)
         if client.dashboard_link and cluster is not None and \

@@ -934,15 +934,11 @@ def _run_dask(todo, out, opts, results, checkpoint) -> None:
     from distributed import KilledWorker, wait
 
     from surfcli import console
-    from surfcli.jobs.threadcap import ThreadCap, core_sets
+    from surfcli.jobs.threadcap import ThreadCap
 
     client, cluster = open_client(opts)
     try:
-        # a local cluster that fills the machine: each worker owns its cores (threadcap)
-        cores = core_sets(opts.workers, opts.threads_per_worker) if cluster is not None \
-            else None
-        client.register_plugin(ThreadCap(opts.threads_per_worker, cores),
-                               name=ThreadCap.name)
+        client.register_plugin(ThreadCap(opts.threads_per_worker), name=ThreadCap.name)
         if client.dashboard_link and cluster is not None and \
                 _has_dashboard(cluster):
             console.info(f"Dask dashboard: {client.dashboard_link}")

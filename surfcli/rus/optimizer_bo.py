@@ -257,3 +257,23 @@ class ConstantGrid:
     def tell(self, x, scores) -> None:
         self._done = True
         self.round += 1
+
+
+class RealSweeps:
+    """The real sweeps an optimiser that plans its own candidates has been told (``X``,
+    ``y``, ``round``), kept in a ``BayesOpt`` (``self._bo``) for BO's noise-aware
+    recommendation: the swept trajectory with the highest GP posterior mean (``replay``,
+    ``twin``)."""
+
+    def tell(self, x: np.ndarray, scores: np.ndarray) -> None:
+        for xi, si in zip(np.atleast_2d(x), np.atleast_1d(scores)):
+            self.X.append(np.asarray(xi, float))
+            self.y.append(float(si))
+        self._bo.tell(x, scores)
+        self.round += 1
+
+    def posterior_mean(self) -> np.ndarray:
+        return self._bo.posterior_mean()
+
+    def recommend(self) -> int:
+        return self._bo.recommend()

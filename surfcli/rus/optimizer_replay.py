@@ -40,7 +40,7 @@ from typing import Any, Callable
 import numpy as np
 
 from surfcli.rus.cem import CEM, CEMConfig
-from surfcli.rus.optimizer_bo import GP, BayesOpt, BOConfig
+from surfcli.rus.optimizer_bo import GP, BayesOpt, BOConfig, RealSweeps
 
 
 @dataclass
@@ -118,7 +118,7 @@ class FrameBank:
         return float(np.max(np.abs(np.array([self.entries[j][1] for j in key]) - heights_m)))
 
 
-class ReplayOpt:
+class ReplayOpt(RealSweeps):
     """Ask/tell over the coefficient box ``lo`` .. ``hi`` (both (5,)) with replayed
     candidate evaluations (module docstring).
 
@@ -237,18 +237,6 @@ class ReplayOpt:
             return self._bo.ask()[:q]  # confirmation of the leaders, or BO (the ablation)
         return self._search(q)
 
-    def tell(self, x: np.ndarray, scores: np.ndarray) -> None:
-        for xi, si in zip(np.atleast_2d(x), np.atleast_1d(scores)):
-            self.X.append(np.asarray(xi, float))
-            self.y.append(float(si))
-        self._bo.tell(x, scores)
-        self.round += 1
-
-    def posterior_mean(self) -> np.ndarray:
-        return self._bo.posterior_mean()
-
-    def recommend(self) -> int:
-        return self._bo.recommend()
 
 
 def lattice_init(lo: float, hi: float, n: int) -> list[np.ndarray]:

@@ -46,7 +46,7 @@ import numpy as np
 
 from surfcli.errors import InputError, NoAnswerError
 from surfcli.rus.cem import CEM, CEMConfig
-from surfcli.rus.optimizer_bo import GP, BayesOpt, BOConfig
+from surfcli.rus.optimizer_bo import GP, BayesOpt, BOConfig, RealSweeps
 
 SOURCES = ("sweep", "top")
 CALIBRATION_GRID = tuple((a, sp) for a in (0.5, 0.65, 0.8, 0.95) for sp in (0.0, 0.1, 0.2))
@@ -408,7 +408,7 @@ def model_scene(m: SubjectModel, margin_m: float = 0.3, material=None):
 
 # -- the optimiser -----------------------------------------------------------------------
 
-class TwinOpt:
+class TwinOpt(RealSweeps):
     """Ask/tell over the coefficient box ``lo`` .. ``hi`` (both (5,)), the model searched in
     simulation (module docstring).
 
@@ -616,18 +616,6 @@ class TwinOpt:
         q = min(len(self.cands), left)
         return np.array([self.cands[(done_conf + i) % len(self.cands)] for i in range(q)])
 
-    def tell(self, x: np.ndarray, scores: np.ndarray) -> None:
-        for xi, si in zip(np.atleast_2d(x), np.atleast_1d(scores)):
-            self.X.append(np.asarray(xi, float))
-            self.y.append(float(si))
-        self._bo.tell(x, scores)
-        self.round += 1
-
-    def posterior_mean(self) -> np.ndarray:
-        return self._bo.posterior_mean()
-
-    def recommend(self) -> int:
-        return self._bo.recommend()
 
     def summary(self) -> dict[str, Any]:
         """The optimize.json ``twin`` block: the model, the search, the candidates with the

@@ -6,18 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from test_nbv_occlusion import _box  # the same box mesh
+
 VOX = 0.003
-
-
-def _box(lo, hi):
-    """Closed outward-oriented box mesh."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    v = np.array([[lo[0], lo[1], lo[2]], [hi[0], lo[1], lo[2]], [hi[0], hi[1], lo[2]],
-                  [lo[0], hi[1], lo[2]], [lo[0], lo[1], hi[2]], [hi[0], lo[1], hi[2]],
-                  [hi[0], hi[1], hi[2]], [lo[0], hi[1], hi[2]]])
-    t = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
-    return v, t
 
 
 def _grid(n):

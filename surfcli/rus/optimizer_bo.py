@@ -263,7 +263,15 @@ class RealSweeps:
     """The real sweeps an optimiser that plans its own candidates has been told (``X``,
     ``y``, ``round``), kept in a ``BayesOpt`` (``self._bo``) for BO's noise-aware
     recommendation: the swept trajectory with the highest GP posterior mean (``replay``,
-    ``twin``)."""
+    ``twin``). ``config.budget`` is the number of real sweeps."""
+
+    @property
+    def n_told(self) -> int:
+        return len(self.y)
+
+    @property
+    def done(self) -> bool:
+        return self.n_told >= self.config.budget
 
     def tell(self, x: np.ndarray, scores: np.ndarray) -> None:
         for xi, si in zip(np.atleast_2d(x), np.atleast_1d(scores)):

@@ -150,14 +150,6 @@ class ReplayOpt(RealSweeps):
                                              batch=config.batch, confirm=config.confirm),
                             seed=seed, init_x=init_x)
 
-    @property
-    def n_told(self) -> int:
-        return len(self.y)
-
-    @property
-    def done(self) -> bool:
-        return self.n_told >= self.config.budget
-
     def add_frames(self, x: np.ndarray, frames) -> None:
         if frames:
             self.bank.add(self.plan(x), frames)

@@ -443,14 +443,6 @@ class TwinOpt(RealSweeps):
         self._bo = BayesOpt(lo, hi, BOConfig(budget=config.budget, n_init=1, confirm=0),
                             seed=seed)
 
-    @property
-    def n_told(self) -> int:
-        return len(self.y)
-
-    @property
-    def done(self) -> bool:
-        return self.n_told >= self.config.budget
-
     def model_sweep(self) -> np.ndarray:
         """The model's own sweep: a constant height at the middle of the range."""
         return np.array([(self.lo[0] + self.hi[0]) / 2, 0, 0, 0, 0])

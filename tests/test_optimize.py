@@ -44,7 +44,7 @@ def test_plan_sweep_literal_path_and_clipping():
 
 
 def test_in_hull_xy_crop_known_answer():
-    from surfcli.rus.optimize import in_hull_xy
+    from surfcli.geometry.hull import in_hull_xy
 
     sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])  # counter-clockwise unit square
     xy = np.array([[0.5, 0.5], [1.05, 0.5], [1.2, 0.5], [-0.09, 0.9], [0.5, -0.11],

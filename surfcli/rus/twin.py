@@ -279,7 +279,7 @@ def build_model(subject: np.ndarray, subject_colors, around: np.ndarray, around_
     """The subject model (module docstring) from the subject's points and colours, the
     points around it (``around``: anything the rig saw; the table is fitted to those outside
     the subject's hull ``hull_xy`` + 2 cm and within 20 cm of it), all in the scene frame."""
-    from surfcli.rus.optimize import in_hull_xy
+    from surfcli.geometry.hull import in_hull_xy
 
     subject = np.asarray(subject, float)
     around = np.asarray(around, float)
@@ -433,6 +433,9 @@ class TwinOpt(RealSweeps):
         self.round = 0
         self.task = None
         self.evaluate: Callable[[list], list[dict]] | None = None
+        self.forget_scene: Callable[[str], None] = lambda scene_dir: None
+        """Drops a model scene folder from the evaluating process's rig cache (set by
+        ``optimize``, whose cache it is)."""
         self.top_view: tuple | None = None
         self.first_sweep: tuple | None = None
         self.model: SubjectModel | None = None
@@ -485,7 +488,6 @@ class TwinOpt(RealSweeps):
         from pathlib import Path
 
         from surfcli.rig.sim.scene import Material, save_scene
-        from surfcli.rus import optimize
 
         real = surface_samples(self.model, self.first_sweep[2])
         x = self.model_sweep()
@@ -502,7 +504,7 @@ class TwinOpt(RealSweeps):
             res = self.evaluate(jobs)
         finally:
             for d in dirs:
-                optimize._CACHE.pop(("scene", str(d)), None)
+                self.forget_scene(str(d))
                 shutil.rmtree(d, ignore_errors=True)
         rows = []
         for (alb, spec), r in zip(CALIBRATION_GRID, res):
@@ -581,9 +583,8 @@ class TwinOpt(RealSweeps):
 
     def close(self) -> None:
         """Drop the model scene from the process's rig cache; remove a temporary folder."""
-        from surfcli.rus import optimize
-
-        optimize._CACHE.pop(("scene", getattr(self, "scene_dir", None)), None)
+        if getattr(self, "scene_dir", None) is not None:
+            self.forget_scene(self.scene_dir)
         tmp = getattr(self, "_tmp", None)
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -113,7 +113,7 @@ def run(run, config: Config) -> StageResult:
     z_ref = float(max(ends[0][2], ends[1][2]))
     cands = candidate_bases(rig.base_T_scene, config.grid_m, config.along_m, config.across_m)
     if hull is not None:
-        from surfcli.rus.optimize import in_hull_xy
+        from surfcli.geometry.hull import in_hull_xy
 
         cands = [T for T in cands
                  if not in_hull_xy(np.linalg.inv(T)[None, :2, 3], hull, config.keep_out_m)[0]]

@@ -118,7 +118,26 @@ def expected_improvement(m: np.ndarray, s: np.ndarray, best: float, xi: float = 
     return (m - best - xi) * norm.cdf(z) + s * norm.pdf(z)
 
 
-class BayesOpt:
+class Told:
+    """The sweeps an optimiser has been told (``X``, ``y``, ``round``) against its budget
+    (``config.budget``)."""
+
+    @property
+    def n_told(self) -> int:
+        return len(self.y)
+
+    @property
+    def done(self) -> bool:
+        return self.n_told >= self.config.budget
+
+    def tell(self, x: np.ndarray, scores: np.ndarray) -> None:
+        for xi, si in zip(np.atleast_2d(x), np.atleast_1d(scores)):
+            self.X.append(np.asarray(xi, float))
+            self.y.append(float(si))
+        self.round += 1
+
+
+class BayesOpt(Told):
     """Ask/tell Bayesian optimisation over the box ``lo`` .. ``hi`` (both (d,))."""
 
     name = "bo"
@@ -137,14 +156,6 @@ class BayesOpt:
 
     def _x(self, u):
         return self.lo + np.asarray(u, float) * (self.hi - self.lo)
-
-    @property
-    def n_told(self) -> int:
-        return len(self.y)
-
-    @property
-    def done(self) -> bool:
-        return self.n_told >= self.config.budget
 
     def _data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(U, y, ok) of the told points in unit coordinates; failed sweeps (nan) are told to
@@ -228,11 +239,6 @@ class BayesOpt:
             okm = np.r_[okm, True]
         return self._x(np.array(picks))
 
-    def tell(self, x: np.ndarray, scores: np.ndarray) -> None:
-        for xi, si in zip(np.atleast_2d(x), np.atleast_1d(scores)):
-            self.X.append(np.asarray(xi, float))
-            self.y.append(float(si))
-        self.round += 1
 
 
 class ConstantGrid:
@@ -259,26 +265,15 @@ class ConstantGrid:
         self.round += 1
 
 
-class RealSweeps:
+class RealSweeps(Told):
     """The real sweeps an optimiser that plans its own candidates has been told (``X``,
     ``y``, ``round``), kept in a ``BayesOpt`` (``self._bo``) for BO's noise-aware
     recommendation: the swept trajectory with the highest GP posterior mean (``replay``,
     ``twin``). ``config.budget`` is the number of real sweeps."""
 
-    @property
-    def n_told(self) -> int:
-        return len(self.y)
-
-    @property
-    def done(self) -> bool:
-        return self.n_told >= self.config.budget
-
     def tell(self, x: np.ndarray, scores: np.ndarray) -> None:
-        for xi, si in zip(np.atleast_2d(x), np.atleast_1d(scores)):
-            self.X.append(np.asarray(xi, float))
-            self.y.append(float(si))
+        super().tell(x, scores)
         self._bo.tell(x, scores)
-        self.round += 1
 
     def posterior_mean(self) -> np.ndarray:
         return self._bo.posterior_mean()

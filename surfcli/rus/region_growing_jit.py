@@ -487,6 +487,16 @@ def _rank_row(p32, idx, r, out_i, out_d):
 
 
 @njit(**_JIT)
+def _rank_scratch(cap):
+    """``grid_knn_cells``' work arrays for up to ``cap`` candidates of a cell: sort keys,
+    buckets, float32 distances, a scratch order, bucket counts, the candidates' coordinates
+    and the own cell's bounds."""
+    return (np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32),
+            np.empty(cap, np.int64), np.empty(cap + 1, np.int64), np.empty(cap, np.float32),
+            np.empty(cap, np.float32), np.empty(cap, np.float32), np.empty(cap))
+
+
+@njit(**_JIT)
 def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ring, u_lo,
                    u_hi, todo, out_i, out_d, tail_d, ok):
     """The ``kr`` nearest neighbours, by FLANN's float32 squared distance (ties: lower index
@@ -510,15 +520,7 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
     k = out_i.shape[1]
     cap = 64
     cand = np.empty(cap, np.int64)
-    keys = np.empty(cap, np.int64)
-    bkt = np.empty(cap, np.int64)
-    d = np.empty(cap, np.float32)
-    tmp = np.empty(cap, np.int64)
-    count = np.empty(cap + 1, np.int64)
-    cxs = np.empty(cap, np.float32)
-    cys = np.empty(cap, np.float32)
-    czs = np.empty(cap, np.float32)
-    own_dk = np.empty(cap)
+    keys, bkt, d, tmp, count, cxs, cys, czs, own_dk = _rank_scratch(cap)
     head = np.empty(kr, np.int64)
     obits = out_d.view(np.int32)
     tbits = tail_d.view(np.int32)
@@ -565,15 +567,7 @@ def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ri
                     m += c
         if m > cap:
             cap = len(cand)
-            keys = np.empty(cap, np.int64)
-            bkt = np.empty(cap, np.int64)
-            d = np.empty(cap, np.float32)
-            tmp = np.empty(cap, np.int64)
-            count = np.empty(cap + 1, np.int64)
-            cxs = np.empty(cap, np.float32)
-            cys = np.empty(cap, np.float32)
-            czs = np.empty(cap, np.float32)
-            own_dk = np.empty(cap)
+            keys, bkt, d, tmp, count, cxs, cys, czs, own_dk = _rank_scratch(cap)
         for c in range(own_lo, own_hi):
             own_dk[c] = -1.0  # not yet ranked in this pass
         dbits = d.view(np.int32)

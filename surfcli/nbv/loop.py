@@ -323,6 +323,13 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
     def gain_plan(prev: np.ndarray, hyps_: list[Hypothesis]) -> PlanResult:
         return gp.plan(prev, np.stack([h.base_T_cam for h in hyps_]) if hyps_ else None)
 
+    def replan(prev: np.ndarray, hyps_: list[Hypothesis], inputs_) -> PlanResult:
+        """A view again after a blocked path or an empty view: by the predicted gain once it
+        has a surface estimate, else by Eq. 1 over the last hypotheses."""
+        if gp is not None and gp.est is not None:
+            return gain_plan(prev, hyps_)
+        return plan_next_view(hyps_, prev, reach, inputs_, cam, cfg.planner, cfg.score)
+
     res = NbvResult([], [], None, None, np.zeros((0, 4, 4)), "", config=cfg.to_dict())
     recs: list[_Recording] = []
     positions: list[np.ndarray] = []
@@ -416,12 +423,8 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
                     return finish("unreachable", f"the arm could not move to view {k}: "
                                   f"{exc.message}", "unreachable")
                 last = res.cycles[-1]
-                prev_b = np.vstack([np.stack(positions)] + [np.stack(blocked)])
-                if gp is not None and gp.est is not None:
-                    pl = gain_plan(prev_b, last.hypotheses)
-                else:
-                    pl = plan_next_view(last.hypotheses, prev_b, reach, last_inputs, cam,
-                                        cfg.planner, cfg.score)
+                pl = replan(np.vstack([np.stack(positions)] + [np.stack(blocked)]),
+                            last.hypotheses, last_inputs)
                 if pl.base_T_cam is None and cfg.unknown.enabled:
                     pl = _plan_unknown(recs, res.voi, rig.base_T_scene,
                                        np.vstack([np.stack(positions), np.stack(blocked)]),
@@ -471,11 +474,7 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
                 hyps_prev = [first]
             else:
                 hyps_prev = next(c for c in reversed(res.cycles) if not c.empty).hypotheses
-                if gp is not None and gp.est is not None:
-                    pl = gain_plan(np.stack(positions), hyps_prev)
-                else:
-                    pl = plan_next_view(hyps_prev, np.stack(positions), reach, last_inputs,
-                                        cam, cfg.planner, cfg.score)
+                pl = replan(np.stack(positions), hyps_prev, last_inputs)
             cyc.plan, cyc.hypotheses = pl, hyps_prev
             if on_cycle:
                 on_cycle(cyc)

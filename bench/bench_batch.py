@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -16,15 +17,23 @@ import time
 from pathlib import Path
 
 
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def _batch(manifest: Path, out: Path, *args: str) -> tuple[float, dict]:
-    t0 = time.perf_counter()
+    """Wall of one ``surfcli batch`` command; its CPU (user + system of the command and every
+    process it waited for) is in the returned summary's ``cpu_s``."""
+    t0, c0 = time.perf_counter(), _children_cpu()
     p = subprocess.run([sys.executable, "-m", "surfcli", "batch", str(manifest), "--out",
                         str(out), *args, "--json"], capture_output=True, text=True,
                        env={**os.environ, "SURFCLI_QUIET": "1"})
     wall = time.perf_counter() - t0
     if p.returncode not in (0, 1):
         raise RuntimeError(f"batch failed: {p.stderr.strip().splitlines()[-1:]}")
-    return wall, json.loads(p.stdout.strip().splitlines()[-1])
+    return wall, {**json.loads(p.stdout.strip().splitlines()[-1]),
+                  "cpu_s": _children_cpu() - c0}
 
 
 def _write(path: Path, rows: list[dict]) -> Path:
@@ -73,7 +82,10 @@ def run() -> list[dict]:
                             f"0-{n - 1}: 2 workers {par:.1f} s, one process {serial:.1f} s "
                             f"(the whole command each); a row: median {task_s[n // 2]:.1f} s "
                             f"in one process, {par_s[n // 2]:.1f} s on a worker (two processes "
-                            f"share the memory bus); all rows ok: {ok}; results equal: {same}; "
+                            f"share the memory bus); the one process used "
+                            f"{s1['cpu_s'] / serial:.2f} cores on average (CPU {s1['cpu_s']:.0f}"
+                            f" s: Embree and Open3D threads), so 2 workers cannot go below "
+                            f"{s1['cpu_s'] / serial / 2:.2f}; all rows ok: {ok}; results equal: {same}; "
                             f"{l0} before, {load()} after"})
         if tag == "wound" or len(jobs) == 1:
             rss = [float(r["worker_rss_mb"]) for r in par_rows if r["worker_rss_mb"]]

@@ -80,12 +80,21 @@ def record_all(out: Path = OUT) -> None:
     # --compare: the same phantom recorded again with other noise, and a smaller wound
     one("wound-pressure", 0, "phoxi-m", **COMPARE_REPEAT)
     one("wound-pressure", 0, "phoxi-m", **COMPARE_SMALL)
+    for kind, seed, kw in SHRUNK_PAIRS:
+        one(kind, seed, "phoxi-m", **kw)
     for kind, seed in CASES:
         one(kind, seed, "d435i")
 
 
 COMPARE_REPEAT = {"nbv_seed": 7}
 COMPARE_SMALL = {"params": {"wound_size": 0.08}, "tag": "-small"}
+SHRUNK_PAIRS = [
+    # the smaller pressure ulcer recorded again with NBV seed 7 (4 views; seed 0 took 3)
+    ("wound-pressure", 0, {**COMPARE_SMALL, "nbv_seed": 7}),
+    ("wound-pressure", 1, COMPARE_SMALL),
+    ("wound-venous", 0, {"params": {"wound_size": 0.044}, "tag": "-small"}),
+]
+"""--compare on more shrunk wounds: each against its phantom's default-size recording."""
 
 
 if __name__ == "__main__" and "--record" in sys.argv:
@@ -345,8 +354,60 @@ def compare_study(out: Path = OUT) -> dict:
     r2 = measure.run(RunDir(small), measure.Config(compare=(str(a), str(small)))).body
     ta, ts = truth(out / "scenes" / "wound-pressure-s0"), truth(out / "scenes" /
                                                                 "wound-pressure-s0-small")
+    pairs = [shrunk_pair(a, small, ta, ts, out)]
+    for kind, seed, kw in SHRUNK_PAIRS:
+        big = out / f"{kind}-s{seed}-phoxi-m-n{seed}"
+        sm = out / f"{kind}-s{seed}{kw['tag']}-phoxi-m-n{kw.get('nbv_seed', seed)}"
+        if not (sm / "nbv" / "final.ply").is_file():
+            continue
+        measure.run(RunDir(big), measure.Config(figure=False))
+        measure.run(RunDir(sm), measure.Config(figure=False))
+        pairs.append(shrunk_pair(big, sm, truth(out / "scenes" / f"{kind}-s{seed}"),
+                                 truth(out / "scenes" / f"{kind}-s{seed}{kw['tag']}"), out))
     return {"repeat_moved": r1, "small": r2,
-            "small_truth_change": {k: ts[k] - ta[k] for k in NAMES}}
+            "small_truth_change": {k: ts[k] - ta[k] for k in NAMES}, "pairs": pairs}
+
+
+def shrunk_pair(a: Path, b: Path, ta: dict, tb: dict, out: Path = OUT) -> dict:
+    """--compare of two measured visits of wounds of known sizes: per measure the true
+    change (from each phantom's ``truth``), the measured one, its error relative to the
+    true change and whether that is within 5 % (max depth: within 0.5 mm, its own
+    target), with each visit's completeness."""
+    from surfcli.runs.rundir import RunDir
+    from surfcli.stages import measure
+
+    body = measure.run(RunDir(b), measure.Config(compare=(str(a), str(b)))).body
+    row = {"a": a.name, "b": b.name, "visits": body["visits"]}
+    for k in NAMES:
+        want, got = tb[k] - ta[k], body["changes"][k]["change"]
+        ok = (abs(got - want) <= 0.0005 if k == "max_depth"
+              else abs(got - want) <= 0.05 * abs(want))
+        row[k] = {"true_change": want, "change": got, "error": got - want,
+                  "relative": (got - want) / want if want else None, "ok": ok,
+                  "uncertainty": body["changes"][k]["uncertainty"]}
+    return row
+
+
+def compare_markdown(pairs: list[dict]) -> str:
+    """The shrunk-wound pairs as a table: per measure the true change, the measured change
+    and its error relative to the true change (max depth: the error in mm)."""
+    head = ("| pair (a -> b) | complete a / b | opening area | bed area | perimeter | "
+            "volume | max depth |")
+    lines = [head, "| " + " | ".join(["---"] * 7) + " |"]
+    fmt = {"opening_area_projected": (1e4, "cm^2"), "bed_area": (1e4, "cm^2"),
+           "perimeter": (1e3, "mm"), "volume": (1e6, "ml")}
+    for p in pairs:
+        cells = [f"{p['a']} -> {p['b']}", " / ".join(
+            "yes" if p["visits"][k]["complete"] else "no" for k in ("a", "b"))]
+        for k in ("opening_area_projected", "bed_area", "perimeter", "volume"):
+            q, (sc, unit) = p[k], fmt[k]
+            cells.append(f"{sc * q['true_change']:+.2f} -> {sc * q['change']:+.2f} {unit} "
+                         f"({100 * q['relative']:+.1f} %{'' if q['ok'] else ', not met'})")
+        q = p["max_depth"]
+        cells.append(f"{1e3 * q['true_change']:+.2f} -> {1e3 * q['change']:+.2f} mm "
+                     f"({1e3 * q['error']:+.2f} mm)")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def run() -> list[dict]:
@@ -374,7 +435,9 @@ if __name__ == "__main__" and "--study" in sys.argv:
     sens = ("phoxi-m",) if "--phoxi" in sys.argv else ("phoxi-m", "d435i")
     print(markdown(study(sensors=sens)))
 if __name__ == "__main__" and "--compare" in sys.argv:
-    print(json.dumps(compare_study(), indent=1, default=str))
+    res = compare_study()
+    print(json.dumps(res, indent=1, default=str))
+    print(compare_markdown(res["pairs"]))
 if __name__ == "__main__" and "--case" in sys.argv:
     # one case: --case KIND SEED SENSOR
     k, sd, sn = sys.argv[sys.argv.index("--case") + 1:][:3]

@@ -286,6 +286,16 @@ def test_compare_repeat_with_motion_and_shrunk_wound(tmp_path):
         assert ch[name]["change"] == pytest.approx(want, rel=0.05), name
     want = tc["bed_area"] - ta["bed_area"]   # the bed area's change is the smallest of its
     assert ch["bed_area"]["change"] == pytest.approx(want, rel=0.10)   # two large terms
+    assert body["complete"] and body["visits"]["a"] == {"complete": True, "missing": []}
+    # a second visit whose recording missed part of the bed: the comparison says so
+    r = np.hypot(pc[:, 0], pc[:, 1])
+    hole = (r > 0.012) & (r < 0.016) & (np.abs(np.arctan2(pc[:, 1], pc[:, 0])) < np.pi / 4)
+    d_dir = visit("d", _bumpy(pc)[~hole], cc[~hole])
+    res = stage.run(RunDir(d_dir), stage.Config(compare=(str(a), str(d_dir))))
+    assert not res.body["complete"] and res.body["visits"]["a"]["complete"]
+    missing = res.body["visits"]["b"]["missing"]
+    assert not res.body["visits"]["b"]["complete"] and "not seen" in missing[0]
+    assert any(w.startswith("visit b is incomplete") and missing[0] in w for w in res.warnings)
 
 
 # ---- the skin model, a curved skin, a jittered wall -------------------------------------
@@ -380,6 +390,31 @@ def test_occluded_part_of_the_bed_at_the_rim_stays_inside_it():
     m = measure_wound(pts[~skin_gap], col[~skin_gap])
     assert m.measures["opening_area_projected"]["value"] == pytest.approx(
         truth["opening_area"], rel=0.015)
+
+
+def test_recorded_lip_beyond_an_occluded_wall_is_inside_the_rim():
+    """A crescent of the bed 6.5 mm wide along a quarter of the rim was not recorded (a
+    wall no view saw into), but the rim's lip, the outer 1.5 mm of the wound, was (seen
+    from above); where the crescent ends it reaches the skin, so the lip is cut off from
+    the rest of the recorded wound. The lip is the wound's: the rim runs along its outer
+    edge, not along the unrecorded crescent's (which is 1.5 mm inside: -3.2 % opening
+    area)."""
+    pts, col, truth = cap_cloud()
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    ang = np.abs(np.arctan2(pts[:, 1], pts[:, 0]))
+    hole = (r > 0.012) & (((r < 0.0185) & (ang < np.pi / 4))
+                          | ((r < 0.0203) & (ang > np.radians(38)) & (ang < np.pi / 4)))
+    m = measure_wound(pts[~hole], col[~hole])
+    q = m.measures
+    assert q["opening_area_projected"]["value"] == pytest.approx(truth["opening_area"],
+                                                                 rel=0.01)
+    assert q["perimeter"]["value"] == pytest.approx(truth["perimeter"], rel=0.01)
+    # the rim samples over the lip lie on it (20 mm from the centre), not 1.5 mm inside
+    rxy = m.rim_xyz[:, :2]
+    over = np.abs(np.arctan2(rxy[:, 1], rxy[:, 0])) < np.radians(30)
+    rr = np.hypot(rxy[over, 0], rxy[over, 1])
+    assert over.sum() > 20 and np.all(np.abs(rr - 0.02) < 0.0005), rr.min()
+    assert not m.complete and "not seen" in m.missing[0]
 
 
 def test_undercut_pit_bed_area_spans_the_mouth_and_says_it_was_not_seen():

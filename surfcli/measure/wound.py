@@ -278,9 +278,22 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
         r_close = max(1, int(round(cfg.close_mm / 1000 / px)))
         step = min(px, 0.5e-3)
 
+        min_occ = np.pi * (2 * spacing / px) ** 2
+        sizes = np.bincount(lab.ravel(), minlength=nlab + 1)
+
         def closed_region(r):
             reg = ndimage.binary_closing(region0, structure=_disk(r))
-            occ = _occluded_next_to(reg, grid.seen, np.pi * (2 * spacing / px) ** 2)
+            occ = _occluded_next_to(reg, grid.seen, min_occ)
+            # the wound's lip beyond an occluded wall: wound-coloured patches that an
+            # occluded patch separates from the bed (the rim's rounded edge seen from
+            # above, the wall under it seen by no view) join the region through it
+            beyond = np.unique(lab[ndimage.binary_dilation(occ, structure=np.ones((3, 3)))
+                                   & ~reg])
+            beyond = beyond[(beyond > 0) & (sizes[beyond] >= min_occ)]
+            if len(beyond):
+                reg = ndimage.binary_closing(region0 | np.isin(lab, beyond),
+                                             structure=_disk(r))
+                occ = _occluded_next_to(reg, grid.seen, min_occ)
             return ndimage.binary_fill_holes(reg | occ)
 
         region = closed_region(r_close)

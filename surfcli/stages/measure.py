@@ -310,6 +310,11 @@ def _compare(config) -> StageResult:
                                       if qa["value"] else None),
                          "uncertainty": float(np.hypot(qa["uncertainty"], qb["uncertainty"])),
                          "unit": qa["unit"]}
+    # a change is as complete as the two measurements it is made of: what either visit
+    # did not see is in that visit's missing list, and in the change's uncertainty
+    visits = {k: {"complete": bool(b.get("complete", False)),
+                  "missing": list(b.get("missing", []))}
+              for k, b in (("a", body_a), ("b", body_b))}
     files = []
     run_b.ensure()
     registration = {k: v for k, v in reg.items()}
@@ -345,6 +350,7 @@ def _compare(config) -> StageResult:
                         "nearest bed point along a's skin normal (+: b higher, filling in)"}
         out = write_json(run_b.path(layout.MEASURE_COMPARE_JSON), "measure-compare", 1, {
             "a": str(a_dir), "b": str(b_dir), "registration": registration,
+            "visits": visits, "complete": all(v["complete"] for v in visits.values()),
             "changes": changes})
         files.append(out)
         for f in files:
@@ -359,7 +365,12 @@ def _compare(config) -> StageResult:
             c = changes[name]
             rows.append((name, f"{c['a']:.4g} -> {c['b']:.4g} ({c['change']:+.3g} ± "
                                f"{c['uncertainty']:.2g} {c['unit']})"))
+    rows.append(("visits complete", ", ".join(
+        f"{k}: " + ("yes" if v["complete"] else "no (" + "; ".join(v["missing"]) + ")")
+        for k, v in visits.items())))
     rows.append(("file", out))
     warnings = [] if reg["ok"] else [f"registration failed: {reg['why']}"]
+    warnings += [f"visit {k} is incomplete, its changes carry what it did not see: "
+                 + "; ".join(v["missing"]) for k, v in visits.items() if not v["complete"]]
     return StageResult("measure", out, body, f"measure --compare {a_dir} {b_dir}", rows,
                        files=files, warnings=warnings)

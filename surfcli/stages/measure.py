@@ -372,5 +372,9 @@ def _compare(config) -> StageResult:
     warnings = [] if reg["ok"] else [f"registration failed: {reg['why']}"]
     warnings += [f"visit {k} is incomplete, its changes carry what it did not see: "
                  + "; ".join(v["missing"]) for k, v in visits.items() if not v["complete"]]
+    from surfcli import console
+
+    for w in warnings:
+        console.warn(f"measure --compare: {w}")
     return StageResult("measure", out, body, f"measure --compare {a_dir} {b_dir}", rows,
                        files=files, warnings=warnings)

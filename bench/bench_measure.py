@@ -92,7 +92,9 @@ SHRUNK_PAIRS = [
     # the smaller pressure ulcer recorded again with NBV seed 7 (4 views; seed 0 took 3)
     ("wound-pressure", 0, {**COMPARE_SMALL, "nbv_seed": 7}),
     ("wound-pressure", 1, COMPARE_SMALL),
+    ("wound-pressure", 2, COMPARE_SMALL),
     ("wound-venous", 0, {"params": {"wound_size": 0.044}, "tag": "-small"}),
+    ("wound-venous", 1, {"params": {"wound_size": 0.044}, "tag": "-small"}),
 ]
 """--compare on more shrunk wounds: each against its phantom's default-size recording."""
 

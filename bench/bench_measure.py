@@ -23,9 +23,10 @@ from the phantom's own geometry (``_truth``), not from the measurement's method:
   undermined volume = whole cavity - open cavity; the deepest columns' skin and bed are
   then located by bisection on the signed-distance functions.
 
-Run: PYTHONPATH=. nice -n 10 .venv/bin/python bench/bench_measure.py [--out DIR]
-(the recordings are cached in DIR, default /tmp/surfcli-bench-measure; the first run records
-14 scans). ``run()`` returns the rows for bench/run.py.
+Run: PYTHONPATH=. nice -n 10 .venv/bin/python bench/bench_measure.py --record, then --study
+(--phoxi: the PhoXi M only) or --compare (the recordings are cached in the folder
+SURFCLI_BENCH_MEASURE, default /tmp/surfcli-bench-measure; --record makes 21: 14 for the study,
+a repeat and 6 shrunk wounds for --compare). ``run()`` returns the rows for bench/run.py.
 """
 
 from __future__ import annotations

@@ -4,13 +4,18 @@ PY := $(VENV)/bin/python
 SURFCLI := $(VENV)/bin/surfcli
 DEMO_RUN ?= runs/demo
 
-.PHONY: setup demo test test-all examples fuzz bench sample-data table1 table2 study-sweeps study-nbv clean
+.PHONY: setup kernels demo test test-all examples fuzz bench sample-data table1 table2 study-sweeps study-nbv clean
 
 $(VENV)/.installed: pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
 	touch $@
 
 setup: $(VENV)/.installed
+
+# The localize path's kernels compiled ahead of time (scripts/build_kernels.py): rebuilt
+# when their sources changed since, a no-op otherwise; a failed build leaves numba's JIT.
+kernels: setup
+	$(PY) scripts/build_kernels.py || true
 
 # The main job on the simulated default (README quick start).
 demo: setup
@@ -21,12 +26,12 @@ demo: setup
 TEST_WORKERS ?= auto
 XDIST := -n $(TEST_WORKERS) --dist loadfile
 
-test: setup
+test: kernels
 	$(PY) -m pytest $(XDIST) tests
 
 # The CI suite plus what it leaves out for time: the killed-and-resumed scans and every
 # --help example (make examples).
-test-all: setup
+test-all: kernels
 	SURFCLI_TESTS=all SURFCLI_EXAMPLES=all $(PY) -m pytest $(XDIST) tests
 
 # Every --help example run, the expensive ones (CEM, the scans, NBV, the sweeps study) too;
@@ -39,7 +44,7 @@ examples: setup
 fuzz: setup
 	SURFCLI_FUZZ=long $(PY) -m pytest tests/test_fuzz.py -s -p no:cacheprovider
 
-bench: setup
+bench: kernels
 	$(PY) bench/run.py --out docs/benchmarks.md
 
 # RUS paper Table I: best constant sweep height per cylinder radius, and the score at 26.5 cm.

@@ -45,8 +45,9 @@ if [ "${SURFCLI_BENCH_PCL:-0}" = 1 ] && ! dpkg -s libpcl-dev >/dev/null 2>&1; th
   fi
 fi
 # numba compiles the localize and sensor loops on first use and caches the machine code
-# beside the modules: compile once here rather than in the first command.
-.venv/bin/python -c "from surfcli.rus.region_growing import knn_graph, region_growing_rgb
+# beside the modules: compile once here rather than in the first command (numba's code, also
+# for the kernels compiled ahead of time below, which it runs where that build is missing).
+SURFCLI_KERNELS=jit .venv/bin/python -c "from surfcli.rus.region_growing import knn_graph, region_growing_rgb
 import numpy as np
 p = np.random.default_rng(0).random((300, 3)); c = (p * 255).astype(np.uint8)
 region_growing_rgb(p, c, knn=knn_graph(p, 100, exact_cuts=(30,)), min_cluster_size=5)
@@ -61,4 +62,11 @@ from surfcli.geometry.curvature import surface_variation
 from surfcli.rus.flann_ties import flann_tree
 surface_variation(p, knn_graph(p, 50).index); flann_tree(p.astype(np.float32))" \
   || echo "setup: numba warm-up failed (the first localize compiles instead)" >&2
+# The localize path's kernels compiled ahead of time into a CPython extension (numba's pycc,
+# about 40 s on 2 cores), so that 'surfcli localize' does not import numba; without it numba
+# runs the same functions.
+.venv/bin/python scripts/build_kernels.py || true
+# Byte-compiled modules, so that a command does not compile surfcli's sources on every start
+# where Python does not write them itself (PYTHONDONTWRITEBYTECODE).
+.venv/bin/python -m compileall -q surfcli >/dev/null || true
 echo "setup: ready (.venv/bin/surfcli)" >&2

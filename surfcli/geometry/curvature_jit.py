@@ -33,7 +33,7 @@ def covariances(points: np.ndarray, neighbours: np.ndarray, threads: int = 2) ->
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, aot="none(f8[:, ::1], i8[:, ::1], i8, i8, f8[:, :, ::1])")
 def _covariances(pts, nb, lo, hi, out):
     k = nb.shape[1]
     g = np.empty((k, 3))

@@ -22,7 +22,7 @@ def count_within(d: np.ndarray, offsets: np.ndarray, distance: float) -> np.ndar
     return _count_cols(np.ascontiguousarray(d), offsets, float(distance))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, aot="i8[::1](f8[:, ::1], f8[::1], f8)")
 def _count_cols(d, offsets, distance):
     n, h = d.shape
     counts = np.zeros(h, np.int64)
@@ -33,7 +33,7 @@ def _count_cols(d, offsets, distance):
     return counts
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, aot="i8[::1](f8[:, ::1], f8[::1], f8)")
 def _count_rows(dt, offsets, distance):
     h, n = dt.shape
     counts = np.zeros(h, np.int64)

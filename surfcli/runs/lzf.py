@@ -21,7 +21,7 @@ def lzf_decompress(data: np.ndarray, size: int) -> np.ndarray | None:
     return out if n == size else None
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, aot="i8(u1[::1], u1[::1])")
 def _lzf(src, dst):
     """Decode ``src`` into ``dst``; the number of bytes written, or -1 (malformed block or
     ``dst`` too small)."""

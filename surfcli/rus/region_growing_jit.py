@@ -9,7 +9,8 @@ is the line-by-line Python transcription they follow), so the partition is the s
 construction and the cost is PCL's O(n k) in machine code: on the real captures about a
 tenth of a second of CPU where the numpy steps take one to three seconds (measured on the
 shared machine, docs/benchmarks.md, pcl_side_by_side). numba compiles these functions on
-first use (tens of seconds) and caches the machine code beside the module;
+first use (tens of seconds) and caches the machine code beside the module, or, for those with
+an ``aot`` signature, run ahead-of-time compiled (:mod:`surfcli.geometry.jit`);
 scripts/setup.sh compiles them once. ``std::sort``'s tie order is libstdc++'s introsort, replayed element for element
 (:func:`_std_sort`; :mod:`surfcli.rus.stdsort` states why it matters).
 
@@ -48,7 +49,7 @@ def grow_and_merge(nb_idx: np.ndarray, nb_d2: np.ndarray, colors: np.ndarray, ne
     return seg, n_seg, region, n_reg
 
 
-@njit(**_JIT)
+@njit(**_JIT, aot="Tuple((i8[::1], i8))(i8[:, ::1], i8[:, ::1], i8, f8)")
 def _grow(nb, col, k, p2p):
     """``applySmoothRegionGrowingAlgorithm`` / ``growRegion`` without the normal tests:
     seeds in index order, breadth first over the first ``k`` neighbours whose colour is
@@ -88,7 +89,8 @@ def _members(seg, n_seg):
     return bucket_order(seg, n_seg)
 
 
-@njit(**_JIT)
+@njit(**_JIT, aot="Tuple((i8[::1], i8[::1], f4[::1]))(i8[:, ::1], f4[:, ::1], i8[::1], i8, "
+                    "i8)")
 def _segment_neighbours(nb, d2, seg, n_seg, max_nbrs):
     """``findSegmentNeighbours`` / ``findRegionsKNN``: per segment, the segments met in its
     points' kNN lists with the smallest point distance, the ``max_nbrs`` nearest by
@@ -140,7 +142,8 @@ def _segment_neighbours(nb, d2, seg, n_seg, max_nbrs):
     return ptr, out_t[:pos], out_d[:pos]
 
 
-@njit(**_JIT)
+@njit(**_JIT, aot="Tuple((i8[::1], i8))(i8[::1], i8, i8[:, ::1], i8[::1], i8[::1], f4[::1], f8, "
+                    "f8, i8)")
 def _merge(seg, n_seg, col, ptr, s_tgt, s_d, r2r, d2t, min_size):
     """``applyRegionMergingAlgorithm``: colour merging of neighbouring segments, then small
     regions into the region of their nearest segment, in region order."""
@@ -496,7 +499,8 @@ def _rank_scratch(cap):
             np.empty(cap, np.float32), np.empty(cap, np.float32), np.empty(cap))
 
 
-@njit(**_JIT)
+@njit(**_JIT, aot="none(f4[:, ::1], i8[::1], i8[::1], i8[::1], i8[::1], i8[::1], f8[::1], f8, i8, i8, "
+                    "i8, i8, b1[::1], i8[:, ::1], f4[:, ::1], f4[::1], b1[::1])")
 def grid_knn_cells(p32, order, ucell, ustart, ucount, dims, origin, size, kr, ring, u_lo,
                    u_hi, todo, out_i, out_d, tail_d, ok):
     """The ``kr`` nearest neighbours, by FLANN's float32 squared distance (ties: lower index
@@ -683,7 +687,7 @@ def _bucket_head(keys, bkt, n, kr, count, tmp, head):
         head[c] = tmp[c]
 
 
-@njit(**_JIT)
+@njit(**_JIT, aot="f8[::1](f4[:, ::1], i8[::1], i8)")
 def kth_sqdist(p32, rows, k):
     """(len(rows),) float64: squared distance (summed in float32) from each of ``rows`` to
     its k-th nearest point (itself first), by brute force: the k-th smallest of all, taken
@@ -712,7 +716,8 @@ def kth_sqdist(p32, rows, k):
     return out
 
 
-@njit(**_JIT)
+@njit(**_JIT, aot="Tuple((i8[::1], i8[::1], i8[::1], i8[::1], i8[::1], i8[::1], f4[::1], "
+                    "f4[::1]))(f4[:, ::1], i8)")
 def flann_tree_arrays(p, leaf_max_size):
     """FLANN 1.9's ``KDTreeSingleIndex`` over (n, 3) float32 points ``p``, as
     :func:`surfcli.rus.flann_ties.flann_tree` builds it (node ids level by level, child1s of

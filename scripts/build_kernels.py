@@ -82,6 +82,7 @@ def _build(jit, importlib, want: int, tmp: Path) -> tuple[int, Path]:
     try:
         cc = CC("_kernels", source_module="surfcli.geometry.jit")
         cc.output_dir = str(tmp)
+        cc.target_cpu = "host"  # as numba's JIT; the hash includes the CPU
         for k in kernels:
             cc.export(jit._symbol(k), k.aot)(k.py_func)
 

@@ -119,13 +119,31 @@ def _symbol(k: Kernel) -> str:
 
 
 def kernels_hash() -> int:
-    """A 60-bit hash of the sources of ``AOT_MODULES`` (paths and contents)."""
+    """A 60-bit hash of the sources of ``AOT_MODULES`` (paths and contents) and of this
+    machine's CPU (the extension is compiled for the host's instruction set, as numba's JIT
+    compiles)."""
     root = Path(__file__).resolve().parents[2]
-    h = hashlib.sha256()
+    h = hashlib.sha256(_cpu_id().encode() + b"\0")
     for name in AOT_MODULES:
         rel = name.replace(".", "/") + ".py"
         h.update(rel.encode() + b"\0" + (root / rel).read_bytes() + b"\0")
     return int(h.hexdigest()[:15], 16)
+
+
+def _cpu_id() -> str:
+    """The CPU model and instruction-set flags (Linux's /proc/cpuinfo, first processor), or
+    the machine type where that file is absent."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            text = fh.read(1 << 16)
+    except OSError:
+        import platform
+
+        return platform.machine()
+    keep = {"vendor_id", "model name", "flags"}
+    lines = [ln for ln in text.split("\n\n", 1)[0].splitlines()
+             if ln.split(":", 1)[0].strip() in keep]
+    return "\n".join(lines)
 
 
 def compiled_module():

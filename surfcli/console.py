@@ -10,12 +10,12 @@ import json
 import os
 import sys
 from contextlib import contextmanager
-from typing import Any, Iterable, Iterator
+from typing import TYPE_CHECKING, Any, Iterable, Iterator
 
 from rich.console import Console
-from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                           TimeElapsedColumn, TimeRemainingColumn)
-from rich.table import Table
+
+if TYPE_CHECKING:  # rich's progress and table modules load when a bar or table is drawn
+    from rich.progress import Progress
 
 err = Console(stderr=True, highlight=False)
 """Console on stderr for progress, warnings and the human summary."""
@@ -115,6 +115,9 @@ def _plain(description: str, total: int | None) -> Iterator[_PlainTask]:
 
 def _bar(disable: bool) -> Progress:
     """The one look of surfcli's progress bars, on stderr."""
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeElapsedColumn(), TimeRemainingColumn(), console=err, disable=disable,
                     transient=False)
@@ -181,6 +184,8 @@ def table(title: str, rows: Iterable[tuple[str, Any]]) -> None:
     """A two-column summary table on stderr."""
     if _quiet():
         return
+    from rich.table import Table
+
     t = Table(title=title, show_header=False, title_justify="left")
     t.add_column(style="bold")
     t.add_column()

@@ -74,8 +74,8 @@ def main(argv: list[str] | None = None) -> None:
 
     # A command imports several hundred modules (numpy, scipy, rich): at the cyclic
     # collector's default first threshold (700 new objects) a collection runs every few
-    # modules, each walking the young objects; at 10,000 it runs a fourteenth as often (the
-    # imports of `localize` about 8 % faster) and cyclic garbage is still collected.
+    # modules, each walking the young objects; at 10,000 it runs a fourteenth as often
+    # (`localize --input`: about 7 % less CPU) and cyclic garbage is still collected.
     gc.set_threshold(10_000, *gc.get_threshold()[1:])
 
     global _json_errors

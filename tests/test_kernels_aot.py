@@ -41,6 +41,7 @@ offsets = np.linspace(-0.01, 0.01, 40)
 t = flann_tree(v.points.astype(np.float32))
 out = dict(points=c.points, colors=c.colors, index=knn.index, d2=knn.sqdist, segments=rg.segments,
            labels=rg.labels, curvature=surface_variation(v.points, knn.index[:, :30]),
+           curvature_wide=surface_variation(v.points, knn.index, k=50),
            within_c=count_within(np.ascontiguousarray(d), offsets, 0.002),
            within_f=count_within(np.asfortranarray(d), offsets, 0.002),
            **{f"tree_{k}": np.asarray(getattr(t, k)) for k in

@@ -168,12 +168,18 @@ def test_compiled_covariances_give_numpys_curvature_bits(rng):
 
     u = rng.random((3000, 2))
     pts = np.column_stack([u, 0.05 * np.sin(5 * u[:, 0]) + 0.002 * rng.normal(size=3000)])
+    wide = knn_graph(pts, 60).index
     for k in (3, 13, 50):
         nb = knn_graph(pts, k).index
         a = surface_variation(pts, nb)
         b = surface_variation(pts, nb, compiled=False)
         assert np.array_equal(a, b)
         assert 0 < a.mean() < 1 / 3
+        # the first k of a wider list, read in place: the same bits as the k-column copy
+        assert np.array_equal(surface_variation(pts, wide, k=k), surface_variation(pts, nb))
+        assert np.array_equal(surface_variation(pts, wide, k=k, compiled=False), a)
+    with pytest.raises(ValueError, match="k must be"):
+        surface_variation(pts, wide, k=61)
 
 
 def test_grid_knn_ties_at_the_kth_place_and_whole_cloud_lists(rng):

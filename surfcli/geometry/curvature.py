@@ -13,7 +13,7 @@ import numpy as np
 
 
 def surface_variation(points: np.ndarray, neighbours: np.ndarray,
-                      compiled: bool = True) -> np.ndarray:
+                      compiled: bool = True, k: int | None = None) -> np.ndarray:
     """PCL curvature of each point from its neighbourhood.
 
     Parameters
@@ -27,6 +27,9 @@ def surface_variation(points: np.ndarray, neighbours: np.ndarray,
     compiled : bool
         Form the covariances by the compiled loop (:mod:`surfcli.geometry.curvature_jit`,
         the same values bit for bit) rather than by numpy.
+    k : int, optional
+        Use the first ``k`` columns of ``neighbours`` (all when None): the same result as
+        ``neighbours[:, :k]``, without copying a wider list.
 
     Returns
     -------
@@ -39,19 +42,22 @@ def surface_variation(points: np.ndarray, neighbours: np.ndarray,
     neighbours = np.asarray(neighbours)
     if neighbours.ndim != 2 or neighbours.shape[0] != len(points):
         raise ValueError(f"neighbours must be ({len(points)}, k), got {neighbours.shape}")
+    k = neighbours.shape[1] if k is None else int(k)
+    if not 1 <= k <= neighbours.shape[1]:
+        raise ValueError(f"k must be in [1, {neighbours.shape[1]}], got {k}")
     if len(points) == 0:
         return np.zeros(0)
     out = np.empty(len(points))
     if compiled:
         from surfcli.geometry.curvature_jit import covariances
 
-        all_cov = covariances(points, neighbours)
+        all_cov = covariances(points, neighbours, k=k)
     chunk = 1 << 15  # (chunk, k, 3) temporaries stay a few tens of MB
     for lo in range(0, len(points), chunk):
         if compiled:
             cov = all_cov[lo:lo + chunk]
         else:
-            nb = points[neighbours[lo:lo + chunk]]
+            nb = points[neighbours[lo:lo + chunk, :k]]
             nb = nb - nb.mean(axis=1, keepdims=True)
             cov = np.einsum("nki,nkj->nij", nb, nb) / nb.shape[1]
         lam = np.linalg.eigvalsh(cov)  # ascending

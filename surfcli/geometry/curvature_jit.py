@@ -14,28 +14,33 @@ import numpy as np
 from surfcli.geometry.jit import njit
 
 
-def covariances(points: np.ndarray, neighbours: np.ndarray, threads: int = 2) -> np.ndarray:
-    """(n, 3, 3) float64 covariance (divided by k) of each row's neighbourhood, computed in
-    ``threads`` contiguous parts of the rows (the loop releases the GIL)."""
+def covariances(points: np.ndarray, neighbours: np.ndarray, threads: int = 2,
+                k: int | None = None) -> np.ndarray:
+    """(n, 3, 3) float64 covariance (divided by k) of each row's neighbourhood, the first
+    ``k`` (all when None) of the row's ``neighbours``, computed in ``threads`` contiguous
+    parts of the rows (the loop releases the GIL). The columns are read in place, so a
+    neighbour list wider than ``k`` is not copied."""
     from concurrent.futures import ThreadPoolExecutor
 
     pts = np.ascontiguousarray(points, dtype=np.float64)
     nb = np.ascontiguousarray(neighbours, dtype=np.int64)
+    k = nb.shape[1] if k is None else int(k)
+    if not 1 <= k <= nb.shape[1]:
+        raise ValueError(f"k must be in [1, {nb.shape[1]}], got {k}")
     n = len(nb)
     out = np.empty((n, 3, 3))
     bounds = np.linspace(0, n, max(1, int(threads)) + 1).astype(np.int64)
     parts = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
     if len(parts) <= 1:
-        _covariances(pts, nb, 0, n, out)
+        _covariances(pts, nb, k, 0, n, out)
     else:
         with ThreadPoolExecutor(max_workers=len(parts)) as ex:
-            list(ex.map(lambda ab: _covariances(pts, nb, ab[0], ab[1], out), parts))
+            list(ex.map(lambda ab: _covariances(pts, nb, k, ab[0], ab[1], out), parts))
     return out
 
 
-@njit(cache=True, nogil=True, aot="none(f8[:, ::1], i8[:, ::1], i8, i8, f8[:, :, ::1])")
-def _covariances(pts, nb, lo, hi, out):
-    k = nb.shape[1]
+@njit(cache=True, nogil=True, aot="none(f8[:, ::1], i8[:, ::1], i8, i8, i8, f8[:, :, ::1])")
+def _covariances(pts, nb, k, lo, hi, out):
     g = np.empty((k, 3))
     for r in range(lo, hi):
         for j in range(k):

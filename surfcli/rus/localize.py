@@ -540,7 +540,7 @@ def localize_cloud(cloud: Cloud | CheckedCloud, base_T_cloud: np.ndarray | None 
                     exact_cuts=(cfg.neighbours, cfg.region_neighbours,
                                 cfg.curvature_neighbours))
     lap("neighbours")
-    curvature = surface_variation(pts, knn.index[:, :min(cfg.curvature_neighbours, knn.k)])
+    curvature = surface_variation(pts, knn.index, k=min(cfg.curvature_neighbours, knn.k))
     lap("curvature")
     rg = region_growing_rgb(pts, colors, distance_threshold_m=cfg.distance_threshold_m,
                             point_color_threshold=cfg.point_color_threshold,

@@ -67,16 +67,30 @@ def cli() -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: run the group and map failures to exit codes."""
+    """Console entry point: run the group and map failures to exit codes.
+
+    As the program itself (``argv`` None: the ``surfcli`` script, ``python -m surfcli``) it
+    also sets the cyclic garbage collector for a short process: its first threshold at
+    10,000 new objects instead of 700 (a command imports several hundred modules, and at 700
+    a collection runs every few of them; `localize --input`: about 7 % less CPU), and every
+    object frozen on the way out (``gc.freeze``), so that the interpreter's collections at
+    exit do not walk them all again (about 0.07 s of the milk cloud's `localize`; the memory
+    is returned when the process ends). Called with ``argv`` (tests, an embedding program)
+    the collector is left alone."""
     import gc
 
-    from surfcli.errors import SurfcliError, interrupt_in
+    program = argv is None
+    if program:
+        gc.set_threshold(10_000, *gc.get_threshold()[1:])
+    try:
+        _main(argv)
+    finally:
+        if program:
+            gc.freeze()
 
-    # A command imports several hundred modules (numpy, scipy, rich): at the cyclic
-    # collector's default first threshold (700 new objects) a collection runs every few
-    # modules, each walking the young objects; at 10,000 it runs a fourteenth as often
-    # (`localize --input`: about 7 % less CPU) and cyclic garbage is still collected.
-    gc.set_threshold(10_000, *gc.get_threshold()[1:])
+
+def _main(argv: list[str] | None) -> None:
+    from surfcli.errors import SurfcliError, interrupt_in
 
     global _json_errors
     _json_errors = "--json" in (sys.argv[1:] if argv is None else argv)

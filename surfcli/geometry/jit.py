@@ -58,10 +58,11 @@ def njit(**options):
     aot = options.pop("aot", None)
 
     def deco(fn):
-        if _state["jit"]:
-            return _numba_njit(fn, options)
         k = Kernel(fn, options, aot)
-        _kernels.append(k)
+        _kernels.append(k)  # every kernel, for the build and the checks
+        if _state["jit"]:  # numba in use already: its dispatcher directly
+            k.dispatcher = _numba_njit(fn, options)
+            return k.dispatcher
         return k
 
     return deco

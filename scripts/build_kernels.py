@@ -43,7 +43,8 @@ def main(argv: list[str]) -> int:
             with open(log, "w") as fh, _redirected(fh):
                 n, out = _build(jit, importlib, want, Path(tmp))
         except Exception as exc:  # noqa: BLE001 - any failure: one line, numba's JIT remains
-            print(f"build_kernels: not built ({type(exc).__name__}: {str(exc)[:200]}; log "
+            why = " ".join(str(exc).split())[:200]
+            print(f"build_kernels: not built ({type(exc).__name__}: {why}; log "
                   f"{log}); numba compiles the kernels instead", file=sys.stderr)
             return 1
         if jit.kernels_hash() != want:

@@ -462,3 +462,74 @@ def test_unclassified_notch_at_the_rim_is_in_the_uncertainty():
     assert err_p > 0.006 and err_a < -0.4e-4       # the rim runs round the notch
     assert abs(err_p) <= q["perimeter"]["uncertainty"]
     assert abs(err_a) <= q["opening_area_projected"]["uncertainty"]
+
+
+def test_deep_pit_with_its_lip_recorded_one_sample_into_the_opening():
+    """A cylindrical pit 20 mm deep (a vertical drop at the rim) whose recording puts skin
+    samples one spacing into the opening along the whole rim (mixed pixels at the drop's
+    edge, fused with the skin): the plan view reads that ring as skin, so the volume is
+    short by about 2 pi a x spacing x depth (-6 %). The uncertainty counts the drop's edge
+    position (the colour rim's dr plus one sample) times the depth right inside the rim,
+    and covers the error; the same pit recorded without the ring states the same term."""
+    a, h = 0.015, 0.02
+    pts, col, truth = pit_cloud(a=a, h=h)
+    rr = np.hypot(pts[:, 0], pts[:, 1])
+    ring = (rr > a - STEP - 1e-9) & (rr < a - 1e-9) & (pts[:, 2] < -h + 1e-9)
+    fat = pts.copy()
+    fat[ring, 2] = 0.0
+    fcol = col.copy()
+    fcol[ring] = SKIN
+    m = measure_wound(fat, fcol)
+    q = m.measures["volume"]
+    err = q["value"] - truth["volume"]
+    assert err < -0.6 * 2 * np.pi * a * STEP * h            # the ring is lost to the volume
+    assert abs(err) <= q["uncertainty"]
+    edge = 2 * np.pi * a * (0.5 * m.spacing + m.spacing) * h
+    assert q["uncertainty"] >= 0.9 * edge
+    m0 = measure_wound(pts, col)
+    assert abs(m0.measures["volume"]["value"] - truth["volume"]) <= 0.3 * q["uncertainty"]
+    assert m0.measures["volume"]["uncertainty"] >= 0.9 * edge
+
+
+def _undercut_pit(a=0.015, h=0.008, t=0.002):
+    """The pit of the test below: skin, floor and a lip t deep recorded, the undercut wall
+    under the lip not."""
+    x, y = _grid()
+    r = np.hypot(x, y)
+    z = np.where(r < a, -h, 0.0)
+    n_t, n_z = int(2 * np.pi * a / STEP), int(t / STEP)
+    tt, zz = np.meshgrid(np.linspace(0, 2 * np.pi, n_t, endpoint=False),
+                         np.linspace(-t, 0, n_z, endpoint=False)[1:], indexing="ij")
+    lip = np.column_stack((a * np.cos(tt.ravel()), a * np.sin(tt.ravel()), zz.ravel()))
+    pts = np.vstack((np.column_stack((x, y, z)), lip))
+    col = np.vstack((np.where((r < a)[:, None], RED, SKIN),
+                     np.tile(RED, (len(lip), 1)))).astype(np.uint8)
+    return pts, col
+
+
+def test_bridged_wall_is_missing_only_when_the_views_left_deep_reachable_unknown_space():
+    """The undercut pit's bed is bridged under its lip all round (over a quarter of it). Whether
+    that is an unrecorded wall or a pocket's mouth is told by the recording's views: when
+    they left unknown space thicker than 2 mm over the opening, part of it in reach of the
+    arm's views (the undercut phantom's D435i recording: 3.1 mm, 97 %), the scan is
+    incomplete and says what is missing; a thin unknown layer (the pressure ulcers'
+    0.2-0.4 mm: its pocket, which no view reaches into) or none in reach keeps it complete,
+    with the bridged span in the notes, as does a cloud without views."""
+    pts, col = _undercut_pit()
+    walls = {"unseen_depth_mm": 3.1, "reachable_share": 0.97, "volume_cm3": 10.3}
+    m = measure_wound(pts, col, unseen_audit=walls)
+    assert not m.complete and len(m.missing) == 1
+    gap = m.measures["bed_area"]["bridged_m2"] / m.measures["bed_area"]["value"]
+    assert gap > 0.2
+    line = m.missing[0]
+    assert "overhanging rim" in line and "10.3 cm^3" in line and "97 %" in line
+    assert f"{100 * m.measures['bed_area']['seen_fraction']:.0f} % of the bed surface" in line
+    for unseen in ({"unseen_depth_mm": 0.3, "reachable_share": None, "volume_cm3": 5.0},
+                   {"unseen_depth_mm": 3.1, "reachable_share": 0.0, "volume_cm3": 10.3},
+                   None):
+        m = measure_wound(pts, col, unseen_audit=unseen)
+        assert m.complete and m.missing == [], unseen
+        assert any("spans surface no view recorded" in n for n in m.notes)
+    # a bed with nothing bridged (the plain pit) stays complete whatever the views left
+    pts, col, _ = pit_cloud()
+    assert measure_wound(pts, col, unseen_audit=walls).complete

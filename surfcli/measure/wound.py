@@ -30,6 +30,7 @@ import numpy as np
 
 from surfcli.errors import NoAnswerError
 from surfcli.nbv.detection import ColorDetectorConfig
+from surfcli.nbv.unknown_space import UnseenConfig
 
 
 @dataclass
@@ -65,6 +66,11 @@ class MeasureConfig:
     the skin: undermining or tunnel."""
     undermining_reach_mm: float = 60.0
     """... counted only this close to the rim."""
+    max_unseen_depth_mm: float = UnseenConfig.max_unseen_depth_mm
+    """Bridged bed surface is a wall a view could still record (``missing``) when the
+    recording's views left unknown space thicker than this over the opening, part of it
+    in reach of the arm's views; thinner, it is a pocket's mouth (a note). The NBV loop's
+    own completeness threshold (``nbv.unknown_space.UnseenConfig``)."""
     min_wound_points: int = 200
     """Fewer wound points than this: no wound (exit 1)."""
     colour: ColorDetectorConfig = field(default_factory=ColorDetectorConfig)
@@ -139,6 +145,7 @@ def _largest_patch(points: np.ndarray, radius: float) -> np.ndarray:
 def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
                   wound: np.ndarray | None = None, rim: np.ndarray | None = None,
                   body_axis: np.ndarray | None = None,
+                  unseen_audit: dict | None = None,
                   config: MeasureConfig | None = None) -> WoundMeasurement:
     """Measure the wound in a recorded cloud.
 
@@ -155,6 +162,12 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
         A closed rim polyline (``rim.read_rim``) as the rim's source.
     body_axis : (3,) float, optional
         Head-to-toe direction: length is measured along it, width across it.
+    unseen_audit : dict, optional
+        The recording's unknown-space audit (``nbv.unknown_space.unseen_audit``: from its
+        views' rays, the unknown space beside the free space they crossed, ``unseen_depth_mm``
+        over the opening, and ``reachable_share``, the part of it that views the arm can
+        take would see): with it, surface bridged under the rim is told apart into walls a
+        view could still record and a pocket's mouth none can (``missing``).
 
     Raises
     ------
@@ -429,7 +442,18 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
              + bed_gap
              + unseen * bed_area)
     seen_bed_area = seen_bed * (1.0 - bed_gap / bed_area) if bed_area > 0 else seen_bed
-    u_vol = (A_plan * sigma_h + (perimeter * dr * 0.5 + rim_strip) * max(mean_depth, 0.0)
+    # the rim's and the wall's top edge's position times the depth the bed reaches right
+    # inside them: on a bowl the depth at the rim is small, under a vertical lip (an
+    # undercut wall, a punched-out edge) it is the whole cavity's. A drop's edge is located
+    # to within one sample of the recording (a mixed pixel or a fused voxel straddling it
+    # lies on either side), on top of the colour rim's ``dr``
+    iu_r, iv_r, in_r = grid.pixel_of(rim_uv)
+    reach = max(1, int(np.ceil(3 * spacing / px)))
+    d_near = ndimage.maximum_filter(np.where(sel, np.maximum(D, 0.0), 0.0),
+                                    footprint=_disk(reach))
+    d_rim = np.where(in_r, d_near[iu_r, iv_r], max(mean_depth, 0.0))
+    u_edge = float(np.sum(ds_rim * (dr + spacing) * d_rim))
+    u_vol = (A_plan * sigma_h + u_edge + rim_strip * max(mean_depth, 0.0)
              + unseen * volume
              + dv_model)
     u_maxd = 2.0 * sigma_h + px + dd_model
@@ -489,7 +513,22 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     if rim_seen < 0.98:
         missing.append(f"{100 * (1 - rim_seen):.1f} % of the rim lies where nothing was "
                        "recorded")
-    if bed_area > 0 and bed_gap > 0.02 * bed_area:
+    audit = unseen_audit or {}
+    deep_unseen = (unseen_audit is not None and bed_area > 0 and bed_gap > 0.02 * bed_area
+                   and float(audit.get("unseen_depth_mm") or 0.0) > cfg.max_unseen_depth_mm
+                   and float(audit.get("reachable_share") or 0.0) > 0.0)
+    if deep_unseen:
+        missing.append(
+            f"{100 * seen_bed_area:.0f} % of the bed surface was recorded: "
+            f"{bed_gap * 1e4:.1f} cm^2 ({100 * bed_gap / bed_area:.0f} %) spans surface no "
+            f"view recorded, and the views left {float(audit.get('volume_cm3', 'nan')):.1f} "
+            f"cm^3 of unknown space beside it ({float(audit['unseen_depth_mm']):.1f} mm over "
+            f"the opening, more than {cfg.max_unseen_depth_mm:g} mm), "
+            f"{100 * float(audit['reachable_share']):.0f} % of which views the arm can take "
+            "would see: walls under an overhanging rim that an oblique view through the "
+            "opening would record; bed area, volume and depth are of the open cavity seen "
+            "from above")
+    if bed_area > 0 and bed_gap > 0.02 * bed_area and not deep_unseen:
         notes.append(f"{bed_gap * 1e4:.1f} cm^2 of the bed area ({100 * bed_gap / bed_area:.0f} "
                      "%) spans surface no view recorded (a wall seen by no view, or the mouth "
                      "of an undermined pocket under its flap): its area is the plan view's "

@@ -118,7 +118,9 @@ def run(run, config: Config) -> StageResult:
         r.input(path)
         if config.rim_file:
             r.input(config.rim_file)
-        m = measure_wound(points, colors, wound=wound, rim=rim, body_axis=axis, config=cfg)
+        m = measure_wound(points, colors, wound=wound, rim=rim, body_axis=axis,
+                          unseen_audit=_unseen_audit(run) if config.input is None else None,
+                          config=cfg)
         rim_file = write_json(run.path(layout.MEASURE_RIM), "measure-rim", 1, {
             "frame": "input", "units": "m", "closed": True, "source": m.rim_source,
             "points": m.rim_xyz})
@@ -165,6 +167,23 @@ def run(run, config: Config) -> StageResult:
             ("file", out)]
     return StageResult("measure", out, json.loads(out.read_text()), "measure", rows,
                        files=files, warnings=list(m.missing))
+
+
+def _unseen_audit(run) -> dict | None:
+    """The NBV recording's unknown-space audit (``nbv/summary.json`` ``unseen``), or None
+    when the run has none (a recording without its views' rays cannot tell it)."""
+    import json
+
+    from surfcli.runs import layout
+
+    path = run.path(layout.NBV_SUMMARY)
+    if not path.is_file():
+        return None
+    try:
+        a = json.loads(path.read_text()).get("unseen")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return a if isinstance(a, dict) and "unseen_depth_mm" in a else None
 
 
 def _pm(q: dict, scale: float, unit: str) -> str:

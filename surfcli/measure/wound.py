@@ -18,7 +18,10 @@ Uncertainties (1 sigma-like, stated so that a repeat recording's change stays wi
 ``sigma_h`` is the skin model's RMS residual on periwound pixels it was not fitted to (sensor
 noise plus model misfit), ``dr`` the rim's position uncertainty (``rim_sigma_spacing`` times
 the point spacing: the colour boundary lies between two samples), and the unseen share of the
-bed is counted against each area and volume.
+bed is counted against each area and volume. The volume also counts the edge of a drop at the
+rim (``dr`` plus one point spacing, times the depth right inside the rim). Bridged bed surface
+is missing, not a note, when the recording's views left deep unknown space in reach of the
+arm (``unseen_audit``).
 """
 
 from __future__ import annotations

@@ -24,7 +24,8 @@ from the phantom's own geometry (``_truth``), not from the measurement's method:
   then located by bisection on the signed-distance functions.
 
 Run: PYTHONPATH=. nice -n 10 .venv/bin/python bench/bench_measure.py --record, then --study
-(--phoxi: the PhoXi M only) or --compare (the recordings are cached in the folder
+(--phoxi: the PhoXi M only), --case KIND SEED SENSOR, --split KIND SEED SENSOR (the
+volume's error split by source, ``split_volume_error``) or --compare (the recordings are cached in the folder
 SURFCLI_BENCH_MEASURE, default /tmp/surfcli-bench-measure; --record makes 21: 14 for the study,
 a repeat and 6 shrunk wounds for --compare). ``run()`` returns the rows for bench/run.py.
 """
@@ -413,6 +414,92 @@ def compare_markdown(pairs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def split_volume_error(run_dir: Path, scene_dir: Path) -> dict:
+    """The volume's error on one recording split by where it comes from (ml): the skin
+    model (its height minus the intact skin's, inside the rim), the recorded bed (the plan
+    view's top minus the generator's first surface below, on recorded pixels), the fill of
+    unrecorded pixels (the same on them), and the rim (the true open cavity outside the rim
+    minus the rim's pixels with none). The recording is first registered to the generator's
+    meshes by point-to-plane ICP (the base frame's recording sits a millimetre or two from
+    the scene's), so that the per-pixel truth is the generator's surfaces ray cast along the
+    measurement's columns and the intact skin found by bisection on its signed distance."""
+    import open3d as o3d
+    from scipy import ndimage
+
+    from surfcli.measure.colour_reg import register_recording
+    from surfcli.measure.planview import fill_nearest
+    from surfcli.measure.wound import measure_wound
+    from surfcli.rig.sim.scene import load_scene
+    from surfcli.runs.clouds import read_cloud
+    from surfcli.runs.rundir import RunDir
+
+    c = read_cloud(run_dir / "nbv" / "final.ply")
+    colors, _ = register_recording(RunDir(run_dir), c.points, c.colors, 0)
+    sc = load_scene(scene_dir)
+    gen = sc.generator
+    g = _geometry(gen["kind"], gen["seed"], gen["params"])
+    T = np.asarray(json.loads((run_dir / "rig" / "rig_wound.json").read_text())["base_T_scene"])
+    Ti = np.linalg.inv(T)
+    meshes = [m for m in sc.meshes if m.role in ("subject", "wound")]
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        np.vstack([m.vertices for m in meshes])))
+    target.estimate_normals()
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.points @ Ti[:3, :3].T
+                                                             + Ti[:3, 3]))
+    for thr in (0.006, 0.003, 0.0015):
+        r = o3d.pipelines.registration.registration_icp(
+            src, target, thr, np.eye(4),
+            o3d.pipelines.registration.TransformationEstimationPointToPlane())
+        src.transform(r.transformation)
+    m = measure_wound(np.asarray(src.points), colors)
+    f, grid = m.frame, m.grid
+    rs = o3d.t.geometry.RaycastingScene()
+    for mesh in meshes:
+        rs.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                         o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+
+    def at(uv, h):
+        return f.origin + uv[:, 0:1] * f.e1 + uv[:, 1:2] * f.e2 + h[:, None] * f.n
+
+    def skin_h(uv, lo=-0.08, hi=0.03, n=400):
+        hs = np.linspace(hi, lo, n)
+        P = (f.origin + uv[:, None, 0:1] * f.e1 + uv[:, None, 1:2] * f.e2
+             + hs[None, :, None] * f.n)
+        s_ = g.intact_sdf(P.reshape(-1, 3)).reshape(len(uv), n) < 0
+        k = np.argmax(s_, axis=1)
+        a, b = hs[np.maximum(k - 1, 0)], hs[k]
+        for _ in range(30):
+            mid = 0.5 * (a + b)
+            ins = g.intact_sdf(at(uv, mid)) < 0
+            a, b = np.where(ins, a, mid), np.where(ins, mid, b)
+        return np.where(s_.any(axis=1), 0.5 * (a + b), np.nan)
+
+    def hit_h(uv, top=0.05):
+        start = at(uv, np.full(len(uv), top))
+        rays = np.hstack((start, np.tile(-f.n, (len(uv), 1)))).astype(np.float32)
+        return top - rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(float)
+
+    known, mask = grid.seen, m.mask
+    top = fill_nearest(np.where(known, grid.top, np.nan), known)
+    S = m.depth + top
+    big = ndimage.binary_dilation(mask, iterations=int(np.ceil(8e-3 / grid.px)))
+    St = np.full(grid.shape, np.nan)
+    Ht = np.full(grid.shape, np.nan)
+    uvb = grid.uv_of(big)
+    St[big], Ht[big] = skin_h(uvb), hit_h(uvb)
+    Dt = np.maximum(St - Ht, 0.0)
+    A = grid.px ** 2 * 1e6
+    out = {"run": run_dir.name, "volume_ml": float(np.nansum(m.depth[mask]) * A),
+           "truth_ml": float(np.nansum(Dt[big]) * A),
+           "skin_model_ml": float(np.nansum((S - St)[mask]) * A),
+           "recorded_bed_ml": float(np.nansum((Ht - top)[mask & known]) * A),
+           "unrecorded_fill_ml": float(np.nansum((Ht - top)[mask & ~known]) * A),
+           "rim_ml": float((np.nansum(Dt[mask]) - np.nansum(Dt[big])) * A),
+           "uncertainty_ml": m.measures["volume"]["uncertainty"] * 1e6}
+    out["error_ml"] = out["volume_ml"] - out["truth_ml"]
+    return out
+
+
 def run() -> list[dict]:
     rows = []
     for r in study():
@@ -441,6 +528,12 @@ if __name__ == "__main__" and "--compare" in sys.argv:
     res = compare_study()
     print(json.dumps(res, indent=1, default=str))
     print(compare_markdown(res["pairs"]))
+if __name__ == "__main__" and "--split" in sys.argv:
+    # the volume's error split by source: --split KIND SEED SENSOR
+    k, sd, sn = sys.argv[sys.argv.index("--split") + 1:][:3]
+    print(json.dumps({key: (round(v, 3) if isinstance(v, float) else v) for key, v in
+                      split_volume_error(OUT / f"{k}-s{sd}-{sn}-n{sd}",
+                                         OUT / "scenes" / f"{k}-s{sd}").items()}))
 if __name__ == "__main__" and "--case" in sys.argv:
     # one case: --case KIND SEED SENSOR
     k, sd, sn = sys.argv[sys.argv.index("--case") + 1:][:3]

@@ -533,3 +533,32 @@ def test_bridged_wall_is_missing_only_when_the_views_left_deep_reachable_unknown
     # a bed with nothing bridged (the plain pit) stays complete whatever the views left
     pts, col, _ = pit_cloud()
     assert measure_wound(pts, col, unseen_audit=walls).complete
+
+
+def test_stage_takes_the_nbv_recordings_unseen_audit(tmp_path):
+    """The stage on a run's own recording reads its views' unknown-space audit from
+    nbv/summary.json: the undercut pit with deep, reachable unknown space beside its
+    bridged wall is incomplete, with a thin layer it is complete; an --input cloud has no
+    views and stays complete."""
+    from surfcli.runs.rundir import RunDir
+    from surfcli.stages import measure as stage
+
+    pts, col = _undercut_pit()
+    for depth, want in ((3.1, False), (0.3, True)):
+        root = tmp_path / f"run{depth}"
+        run = RunDir(root)
+        run.ensure()
+        (root / "nbv").mkdir()
+        _write_cloud(root / "nbv" / "final.ply", pts, col)
+        (root / "nbv" / "summary.json").write_text(json.dumps({"unseen": {
+            "unseen_depth_mm": depth, "reachable_share": 0.97 if depth > 2 else None,
+            "volume_cm3": 10.3 if depth > 2 else 1.0}}))
+        res = stage.run(run, stage.Config(figure=False))
+        body = json.loads((root / "measure" / "measure.json").read_text())
+        assert body["complete"] is want and res.body["complete"] is want
+        assert ("overhanging rim" in " ".join(body["missing"])) is (not want)
+        if not want:
+            assert any("overhanging rim" in w for w in res.warnings)
+    res = stage.run(RunDir(tmp_path / "imp"), stage.Config(
+        input=str(tmp_path / "run3.1" / "nbv" / "final.ply"), figure=False))
+    assert res.body["complete"]

@@ -425,16 +425,7 @@ def test_undercut_pit_bed_area_spans_the_mouth_and_says_it_was_not_seen():
     face below the lip was not recorded, less the 2-spacing reach of the recorded lip and
     floor (2 pi a (h - t - 4 spacings)), and is outside the seen share."""
     a, h, t = 0.015, 0.008, 0.002
-    x, y = _grid()
-    r = np.hypot(x, y)
-    z = np.where(r < a, -h, 0.0)
-    n_t, n_z = int(2 * np.pi * a / STEP), int(t / STEP)
-    tt, zz = np.meshgrid(np.linspace(0, 2 * np.pi, n_t, endpoint=False),
-                         np.linspace(-t, 0, n_z, endpoint=False)[1:], indexing="ij")
-    lip = np.column_stack((a * np.cos(tt.ravel()), a * np.sin(tt.ravel()), zz.ravel()))
-    pts = np.vstack((np.column_stack((x, y, z)), lip))
-    col = np.vstack((np.where((r < a)[:, None], RED, SKIN),
-                     np.tile(RED, (len(lip), 1)))).astype(np.uint8)
+    pts, col = _undercut_pit(a, h, t)
     m = measure_wound(pts, col)
     q = m.measures["bed_area"]
     truth = np.pi * a * a + 2 * np.pi * a * h
@@ -492,8 +483,8 @@ def test_deep_pit_with_its_lip_recorded_one_sample_into_the_opening():
 
 
 def _undercut_pit(a=0.015, h=0.008, t=0.002):
-    """The pit of the test below: skin, floor and a lip t deep recorded, the undercut wall
-    under the lip not."""
+    """A cylindrical pit of radius a and depth h undercut below a lip t deep: skin, floor and
+    the lip's face recorded, the undercut wall under the lip not."""
     x, y = _grid()
     r = np.hypot(x, y)
     z = np.where(r < a, -h, 0.0)

@@ -411,6 +411,136 @@ def _study_case(kind: str, seed: int, robot: str, sensor: str, max_views: int = 
     return out
 
 
+def _ceiling_case(kind: str, seed: int, robot: str, sensor: str, ks=range(2, 7),
+                  time_limit_s: float = 60.0) -> dict:
+    """What joint planning can reach at all, on the ground-truth visibility matrix of the
+    oracle study (``_study_case``'s ``M``): for each k, the exact k-view optimum (MILP),
+    greedy set cover, greedy + 1-swap local search (``surfcli.nbv.cover``), and the same
+    three with the first view fixed to the one the loop records first (detection and
+    ``first_pose``, the same for every planner: ``run_nbv`` with ``max_views = 1``), i.e.
+    the ceiling of any planner that keeps its first view. Shares of the reachable-visible
+    wound samples (what some candidate view sees); ratios to the unconstrained optimum."""
+    from surfcli.nbv.cover import greedy_cover, joint_cover
+    from surfcli.nbv.evaluation import (NbvEvalConfig, max_coverage_exact, views_see,
+                                        visibility_matrix, wound_samples)
+    from surfcli.nbv.loop import NbvConfig, run_nbv
+    from surfcli.nbv.rigs import wound_rig_file
+    from surfcli.rig.capture import CaptureConfig
+    from surfcli.rig.registry import build_sim
+    from surfcli.rig.sim.phantoms import make_phantom
+
+    t0 = time.perf_counter()
+    sc = make_phantom(kind, seed=seed)
+    rf = wound_rig_file(robot, sensor, tempfile.mkdtemp())
+    rig, _ = build_sim(CaptureConfig(sensor=sensor, robot=robot, seed=seed), scene=sc,
+                       rig_file=rf)
+    cfg = NbvConfig(robot=robot, sensor=sensor, max_views=1, seed=seed)
+    res = run_nbv(rig, cfg)
+    out = {"kind": kind, "seed": seed, "rig": f"{robot}+{sensor}"}
+    if res.failure or not res.cycles:
+        out["failure"] = res.failure or "no first view"
+        return out
+    S = np.linalg.inv(rig.base_T_scene)
+    reach = _reach(rig)
+    ecfg = NbvEvalConfig()
+    G, N = wound_samples(sc, ecfg.gt_samples)
+    _, M, n_dirs = visibility_matrix(sc, G, N, reach.check, rig.base_T_scene,
+                                     rig.camera.sensor, cfg.d_rec(), ecfg)
+    seen = M.any(axis=0)
+    first = views_see(sc, G, N, S @ res.cycles[0].frame.base_T_cam, rig.camera.sensor,
+                      ecfg)[0] & seen
+    share = lambda m: round(float(m[seen].mean()), 4)  # noqa: E731
+    def union(v):
+        return M[np.asarray(v, int)].any(axis=0) if len(v) else np.zeros_like(seen)
+    out.update({"reachable_views": int(len(M)), "view_directions": int(n_dirs),
+                "first_view": share(first), "rows": []})
+    for k in ks:
+        ex = max_coverage_exact(M, k, time_limit_s=time_limit_s)
+        gr = greedy_cover(M, k)
+        gs, _ = joint_cover(M, k)
+        # first view fixed: k - 1 more views on what it does not see
+        w_rest = (seen & ~first).astype(float)
+        if k - 1 >= 1 and w_rest.sum() > 0:
+            exf = max_coverage_exact(M, k - 1, weights=w_rest, time_limit_s=time_limit_s)
+            ex_f = share(first | union(exf.views)) if len(exf.views) else float("nan")
+            ub_f = round(float((first.sum() + exf.bound * w_rest.sum()) / seen.sum()), 4)
+            f_opt = bool(exf.optimal)
+        else:
+            ex_f = ub_f = share(first)
+            f_opt = True
+        grf = greedy_cover(M, k - 1, covered=first)
+        gsf, _ = joint_cover(M, k - 1, covered=first)
+        best = max(ex.share if np.isfinite(ex.share) else 0.0, share(union(gs)))
+        row = {"k": k, "exact": round(float(ex.share), 4), "exact_bound": round(ex.bound, 4),
+               "exact_optimal": bool(ex.optimal), "greedy": share(union(gr)),
+               "greedy_swap": share(union(gs)), "first_exact": ex_f,
+               "first_exact_bound": ub_f, "first_exact_optimal": f_opt,
+               "first_greedy": share(first | union(grf)),
+               "first_greedy_swap": share(first | union(gsf))}
+        for key in ("greedy", "greedy_swap", "first_exact", "first_greedy",
+                    "first_greedy_swap"):
+            row[f"ratio_{key}"] = round(row[key] / best, 4) if best > 0 else None
+        out["rows"].append(row)
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    return out
+
+
+def ceiling(kinds, seeds, rigs, out=None) -> list[dict]:
+    """``_ceiling_case`` for every phantom x seed x rig; one JSON line per case
+    (``python bench/bench_nbv.py --ceiling``)."""
+    import json
+    import sys
+
+    rows = []
+    for robot, sensor in rigs:
+        for kind in kinds:
+            for seed in seeds:
+                try:
+                    r = _ceiling_case(kind, int(seed), robot, sensor)
+                except Exception as exc:   # a crash is a result, not the end of the table
+                    r = {"kind": kind, "seed": int(seed), "rig": f"{robot}+{sensor}",
+                         "failure": f"{type(exc).__name__}: {exc}"}
+                rows.append(r)
+                print(json.dumps(r), file=out or sys.stdout, flush=True)
+    return rows
+
+
+def ceiling_markdown(cases: list[dict]) -> str:
+    """The table of ``_ceiling_case`` answers (docs/nbv.md): per case, the exact optimum at
+    each k (%; "*" not proven within the time limit: best known, then HiGHS' bound) and the
+    ratios to it (to the best known where not proven) of greedy, greedy + swap, and, with
+    the first view fixed, the exact optimum and greedy + swap; below 0.95 in bold."""
+    rows = [r for r in cases if r.get("rows")]
+    if not rows:
+        return ""
+    ks = [q["k"] for q in rows[0]["rows"]]
+    out = ["| case | first view (%) | | " + " | ".join(f"k = {k}" for k in ks) + " |",
+           "| --- | --- | --- | " + " | ".join("---" for _ in ks) + " |"]
+    for r in rows:
+        name = f"{r['kind']} s{r['seed']}" + ("" if r["rig"] == "ur5e+phoxi-m"
+                                            else f" ({r['rig']})")
+        ex = [f"{100 * q['exact']:.1f}" if q["exact_optimal"] else
+              f"{100 * max(q['exact'], q['greedy_swap']):.1f}* (<= "
+              f"{100 * q['exact_bound']:.1f})" for q in r["rows"]]
+        keys = ("greedy", "greedy_swap", "first_exact", "first_greedy_swap")
+        if all(q["exact"] == 1.0 and all(q[f"ratio_{k}"] == 1.0 for k in keys)
+               for q in r["rows"]):
+            out.append(f"| {name} | {100 * r['first_view']:.1f} | exact 100 %, every "
+                       f"ratio 1.000 | " + " | ".join("1.000" for _ in ks) + " |")
+            continue
+        out.append(f"| {name} | {100 * r['first_view']:.1f} | exact (%) | " + " | ".join(ex)
+                   + " |")
+        for key, label in (("greedy", "greedy"), ("greedy_swap", "greedy + swap"),
+                           ("first_exact", "first fixed: exact"),
+                           ("first_greedy_swap", "first fixed: greedy + swap")):
+            cells = []
+            for q in r["rows"]:
+                v = q[f"ratio_{key}"]
+                cells.append("-" if v is None else f"**{v:.3f}**" if v < 0.95 else f"{v:.3f}")
+            out.append(f"| | | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def greedy_curve(M: np.ndarray, k: int) -> list[float]:
     """Greedy set cover on the bool (views, samples) matrix ``M``: the share of what any
     view sees after 1..k views."""
@@ -451,6 +581,21 @@ def main() -> int:
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    if "--ceiling-table" in sys.argv:
+        # --ceiling-table FILE...: the markdown table of --ceiling's JSON lines
+        files = sys.argv[sys.argv.index("--ceiling-table") + 1:]
+        cases = [json.loads(line) for f in files for line in Path(f).read_text().splitlines()
+                 if line.startswith("{")]
+        print(ceiling_markdown(cases))
+        return 0
+    if "--ceiling" in sys.argv:
+        # --ceiling [--kinds a,b] [--seeds 0,1,..] [--rigs ur5e+phoxi-m,ur3e+d435i]
+        a = sys.argv
+        opt = lambda k, d: a[a.index(k) + 1].split(",") if k in a else d  # noqa: E731
+        ceiling(opt("--kinds", ["wound-pressure", "wound-venous", "wound-undercut"]),
+                [int(x) for x in opt("--seeds", ["0", "1", "2"])],
+                [tuple(r.split("+")) for r in opt("--rigs", ["ur5e+phoxi-m"])])
+        return 0
     if "--study" in sys.argv:
         # --study [--kinds a,b] [--seeds 0,1,..] [--rigs ur5e+phoxi-m,ur3e+d435i]
         # [--set JSON] (NbvConfig fields, e.g. '{"unknown": {"enabled": true}}')

@@ -151,3 +151,71 @@ def test_loop_gain_planner_switch_in_config():
     cfg = config_from_dict(NbvConfig, {**NbvConfig().to_dict(),
                                        "gain": {"enabled": False, "lookahead": 1}})
     assert cfg.gain.enabled is False and cfg.gain.lookahead == 1
+
+
+class _Sensor:
+    params = {"grazing_start_deg": 60.0}
+    baseline_m = 0.0
+
+
+def _strip_planner(joint: bool, max_views: int = 6):
+    """A 60 cm strip of 200 samples (3 mm) at z = 0.05, none covered, and three downward
+    candidate views (no occluder): A sees samples 0-99, B 100-199, C (higher, between
+    them) 33-166, the most of the three. Greedy takes C, then A or B (167 of 200); the
+    best pair is {A, B} (all 200)."""
+    from surfcli.nbv.gain import GainConfig, GainPlanner, SurfaceEstimate
+    from surfcli.nbv.occlusion import OcclusionConfig
+    from surfcli.nbv.planner import Reach
+    from surfcli.nbv.voi import OrientedBox, camera_looking_along
+
+    x = (np.arange(200) + 0.5) * VOX
+    P = np.column_stack((x, np.zeros_like(x), np.full_like(x, 0.05)))
+    est = SurfaceEstimate(P, np.tile([0.0, 0, 1], (200, 1)), np.ones(200, bool),
+                          np.zeros(200, bool))
+    C = np.array([[0.15, 0, 0.05 + 0.149 / 0.64], [0.45, 0, 0.05 + 0.149 / 0.64],
+                  [0.3, 0, 0.05 + 0.2 / 0.64]])
+    T = camera_looking_along(C, np.tile([0.0, 0, -1], (3, 1)))
+    reach = Reach(lambda X: (np.ones(len(X), bool), np.full(len(X), "ok", object)))
+    gp = GainPlanner(GainConfig(enabled=True, joint=joint, joint_max_views=max_views,
+                                refine_top=0), _cam(), _Sensor(), reach, np.eye(4),
+                     OcclusionConfig(), 0.3, 0.08)
+    gp.est, gp.covered, gp.occluder = est, np.zeros(200, bool), None
+    gp.voi = OrientedBox(np.array([0.3, 0, 0.05]), np.eye(3), np.array([0.3, 0.01, 0.01]))
+    gp._hemi = T
+    return gp, T
+
+
+def test_joint_step_takes_a_view_of_the_optimal_pair_not_greedys():
+    """Greedy (joint off) records C (134 samples); the joint step plans {A, B} and records
+    A or B (100); after A is recorded, it takes B (the other 100): all 200 in two views,
+    where greedy's two reach 167. With a set of one (joint_max_views = 1) it is greedy."""
+    gp, T = _strip_planner(joint=False)
+    far = np.array([[5.0, 5, 5]])
+    pl = gp.plan(far)
+    assert np.allclose(pl.base_T_cam, T[2]) and pl.counts["predicted_gain"] == 134
+    assert "joint_set" not in pl.counts
+    gp, T = _strip_planner(joint=True)
+    pl = gp.plan(far)
+    assert pl.counts["joint_set"] == 2 and pl.counts["predicted_gain"] == 100
+    a = 0 if np.allclose(pl.base_T_cam, T[0]) else 1
+    assert np.allclose(pl.base_T_cam, T[a]) and "joint set of 2" in pl.why
+    assert pl.stop is None
+    gp.covered[a * 100:(a + 1) * 100] = True
+    pl2 = gp.plan(np.vstack((far, T[a:a + 1, :3, 3])))
+    assert np.allclose(pl2.base_T_cam, T[1 - a]) and pl2.counts["predicted_gain"] == 100
+    gp, T = _strip_planner(joint=True, max_views=1)
+    assert np.allclose(gp.plan(far).base_T_cam, T[2])
+
+
+def test_gain_planner_says_why_it_chose_no_view():
+    """``PlanResult.stop``: "complete" below the gain threshold, "no candidate" when every
+    candidate is within the proximity of an earlier recording, "no estimate" without one."""
+    gp, T = _strip_planner(joint=True)
+    gp.covered[:] = True
+    pl = gp.plan(np.array([[5.0, 5, 5]]))
+    assert pl.base_T_cam is None and pl.stop == "complete"
+    gp.covered[:] = False
+    pl = gp.plan(T[:, :3, 3])
+    assert pl.base_T_cam is None and pl.stop == "no candidate"
+    gp.est = None
+    assert gp.plan(np.array([[5.0, 5, 5]])).stop == "no estimate"

@@ -38,7 +38,9 @@ hemisphere_candidates`` about the volume's centre at d_rec, Filko's hypothesis p
 ``planner.local_candidates`` around the best ``refine_top`` of them; all through the arm's
 reach and the view guard, none within ``PlannerConfig.proximity_m`` of an earlier recording.
 Greedy on the gain; the loop stops when the best gain is below ``min_gain_share`` of the
-estimate's samples.
+estimate's samples. With ``GainConfig.joint`` the view recorded is instead one of a set
+chosen jointly on the predicted visibility (greedy set cover and 1-swap local search,
+``nbv/cover.py``), the recordings' coverage fixed, the set re-planned after each recording.
 """
 
 from __future__ import annotations
@@ -94,6 +96,17 @@ class GainConfig:
     optimum). Measured on wound-pressure seed 0 (docs/nbv.md): no better than greedy, so
     1 by default."""
     lookahead_top: int = 48
+    joint: bool = False
+    """Choose the next view as one of a set of views chosen jointly on the predicted
+    visibility (``_joint_first``): the set size is the predicted number of views to
+    complete (the fewest m, at most ``joint_max_views``, whose jointly chosen set leaves no
+    candidate that adds ``min_gain_share`` of the counted samples), the set is chosen among the
+    ``joint_top`` best candidates by greedy set cover and 1-swap local search
+    (``surfcli.nbv.cover``) with what the recordings cover fixed, and its member with the
+    largest predicted gain is recorded; the set is planned again after each recording.
+    Supersedes ``lookahead``. Off by default (docs/nbv.md, "Joint planning")."""
+    joint_top: int = 48
+    joint_max_views: int = 6
     wound_only: bool = True
     """The stop rule counts only the recorded samples that the detector's colour mask
     (``ColorDetector.mask``) marks wound tissue (most of their points), and the completion:
@@ -423,6 +436,15 @@ class GainPlanner:
         return best_gain(T, self.est, self.covered, self.cam, self.incidence, self.occluder,
                          self.baseline, self.cfg.end_tolerance_m, self.cfg.batch, w)
 
+    def _wound_gain(self, T: np.ndarray, g: float, w: np.ndarray, counted: np.ndarray
+                    ) -> float:
+        """The counted (wound) part of the predicted gain ``g`` of the pose ``T``."""
+        if self.est.wound is None or g <= 0:
+            return max(float(g), 0.0)
+        v = predicted_visible(T[None], self.est, self.cam, self.incidence, self.occluder,
+                              self.baseline, self.cfg.end_tolerance_m)[0]
+        return float(w[v & ~self.covered & counted].sum())
+
     def _pair_first(self, T: np.ndarray, g: np.ndarray) -> tuple[int, float]:
         """Index of the first view of the best pair among the ``lookahead_top`` best
         candidates (larger single gain of the two), and the pair's joint gain."""
@@ -438,6 +460,33 @@ class GainPlanner:
         g[top] = s                       # exact for every pose of the pair search
         return int(top[first]), float(pair[a, b])
 
+    def _joint_first(self, T: np.ndarray, g: np.ndarray, counted: np.ndarray, need: float
+                     ) -> tuple[int, np.ndarray]:
+        """``GainConfig.joint``: index (into ``T``) of the view to record now, and the
+        indices of the jointly chosen set it belongs to."""
+        from surfcli.nbv.cover import joint_cover
+
+        top = np.argsort(-g, kind="stable")[:self.cfg.joint_top]
+        w = np.where(self.est.completion, self.cfg.completion_weight, 1.0)
+        A = predicted_visible(T[top], self.est, self.cam, self.incidence, self.occluder,
+                              self.baseline, self.cfg.end_tolerance_m)
+        s = (A & ~self.covered).astype(float) @ w
+        g[top] = s                       # exact for every pose of the joint search
+        # predicted views to complete: the fewest m whose jointly chosen set leaves no
+        # view that adds the stop share of the counted samples
+        wc = w * counted
+        Af = A.astype(float)
+        sel = np.zeros(0, int)
+        for m in range(1, max(1, self.cfg.joint_max_views) + 1):
+            sel, _ = joint_cover(A, m, w, self.covered)
+            rest = ~(self.covered | A[sel].any(axis=0))
+            if not len(sel) or float((Af @ (wc * rest)).max()) < need:
+                break
+        if not len(sel):
+            sel = np.array([int(np.argmax(s))])
+        first = sel[int(np.argmax(s[sel]))]
+        return int(top[first]), top[sel]
+
     def plan(self, previous_positions: np.ndarray, extra: np.ndarray | None = None):
         """The reachable candidate with the largest predicted gain (``planner.PlanResult``;
         ``base_T_cam`` None when it is below ``min_gain_share`` of the samples or none is
@@ -448,7 +497,7 @@ class GainPlanner:
 
         if self.est is None or not len(self.est):
             return PlanResult(None, -1, False, "no surface estimate to plan on", 0, 0,
-                              {"predicted_gain": 0})
+                              {"predicted_gain": 0}, stop="no estimate")
         if self._hemi is None:   # the reachable hemisphere does not change within a run
             self._hemi = hemisphere_candidates(self.voi.centre, self.base_T_scene[:3, 2],
                                                self.d_rec, self.reach, RefineConfig())
@@ -482,23 +531,31 @@ class GainPlanner:
         if not len(T):
             counts["predicted_gain"] = 0
             return PlanResult(None, -1, False, "no reachable candidate view clear of earlier "
-                              "recordings", 0, 0, counts)
+                              "recordings", 0, 0, counts, stop="no candidate")
         j = int(np.argmax(g))
-        if self.cfg.lookahead >= 2 and len(T) >= 2 and g[j] > 0:
+        if self.cfg.lookahead >= 2 and not self.cfg.joint and len(T) >= 2 and g[j] > 0:
             j, pair = self._pair_first(T, g)
             counts["pair_gain"] = int(round(pair))
-        gw = max(g[j], 0.0)
-        if self.est.wound is not None and g[j] > 0:   # the chosen view's wound part
-            v = predicted_visible(T[j:j + 1], self.est, self.cam, self.incidence,
-                                  self.occluder, self.baseline, self.cfg.end_tolerance_m)[0]
-            gw = float(w[v & ~self.covered & counted].sum())
+        gw = self._wound_gain(T[j], g[j], w, counted)
         counts["predicted_gain"] = int(max(g[j], 0))
         counts["predicted_wound_gain"] = int(round(gw))
         share = gw / max(total, 1.0)
         if gw < max(need, 1e-9):
             return PlanResult(None, -1, False, f"predicted gain {share:.1%} of the estimate "
-                              f"(< {self.cfg.min_gain_share:.0%})", len(T), 0, counts)
+                              f"(< {self.cfg.min_gain_share:.0%})", len(T), 0, counts,
+                              stop="complete")
+        if self.cfg.joint and len(T) >= 2:
+            # the stop is decided on the best single view above; the view taken is the
+            # jointly chosen set's
+            j, sel = self._joint_first(T, g, counted, need)
+            gw = self._wound_gain(T[j], g[j], w, counted)
+            counts["joint_set"] = int(len(sel))
+            counts["predicted_gain"] = int(max(g[j], 0))
+            counts["predicted_wound_gain"] = int(round(gw))
+            share = gw / max(total, 1.0)
         return PlanResult(T[j].copy(), -1, False, f"predicted gain {g[j]:.0f}, of the wound "
                           f"{gw:.0f} ({share:.1%} of its {total:.0f}; {len(self.est)} samples, "
-                          f"{int(self.covered.sum())} covered; {len(T)} candidates)",
+                          f"{int(self.covered.sum())} covered; {len(T)} candidates"
+                          + (f"; first of a joint set of {counts['joint_set']}"
+                             if "joint_set" in counts else "") + ")",
                           len(T), 0, counts)

@@ -643,7 +643,7 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             # below the gain threshold: as complete as the candidate views can make it (the
             # end-of-run audit may still say what stayed unseen); no candidate at all: none
             # reachable
-            return finish("complete" if plan.why.startswith("predicted gain ")
+            return finish("complete" if plan.stop == "complete"
                           else "no reachable hypothesis")
         if plan.base_T_cam is None:
             stop = "complete" if not hyps else "unreachable"

@@ -104,6 +104,12 @@ class PlanResult:
     tried: int
     sphere_candidates: int
     counts: dict
+    stop: str | None = None
+    """Why no view was chosen, when ``base_T_cam`` is None and the planner says (the gain
+    planner, ``gain.GainPlanner.plan``): ``"complete"`` (the best predicted gain is below
+    the stop threshold), ``"no estimate"`` (no surface estimate to plan on) or
+    ``"no candidate"`` (no reachable candidate view clear of earlier recordings); None
+    otherwise."""
 
 
 def plan_next_view(hypotheses: list[Hypothesis], previous_positions: np.ndarray,

@@ -128,7 +128,8 @@ def run(run, config: Config) -> StageResult:
             "next": None if plan is None else {
                 "base_T_cam": plan.base_T_cam, "hypothesis": plan.chosen,
                 "via_sphere_slice": plan.via_sphere, "why": plan.why, "tried": plan.tried,
-                "sphere_candidates": plan.sphere_candidates, "counts": plan.counts}}))
+                "sphere_candidates": plan.sphere_candidates, "counts": plan.counts,
+                "stop": plan.stop}}))
         files.append(draw_cycle_figure(c, c.voi, path(layout.NBV_CYCLE_FIGURE)))
         console.info(f"nbv cycle {c.index}: {c.classes['frontier']} frontier, "
                      f"{c.classes['edge']} edge points, {len(c.dplanes)} DPlanes, "

@@ -10,7 +10,9 @@ hypotheses, scoring, reachability) on a 1M-point cloud. CPU time is reported nex
 time (the machine is shared).
 
 The oracle rows: greedy and exact (MILP) maximum coverage of the reachable-visible wound
-with 1..8 of the discretised hemisphere views, and the fewest of them for 99 %.
+with 1..8 of the discretised hemisphere views, and the fewest of them for 99 %. The ceiling
+rows (wound-pressure seed 0): the same optimum with the loop's first view kept, what any
+planner that keeps it can reach (``--ceiling``: every phantom and seed, docs/nbv.md).
 
 The oracle study (``--study``): every wound phantom x seeds x rigs, NBV's coverage against
 the exact optimum of the candidate set at NBV's number of views and the fewest views the
@@ -611,6 +613,30 @@ def main() -> int:
     return 0
 
 
+def _ceiling_rows(kind: str = "wound-pressure", robot: str = "ur5e",
+                  sensor: str = "phoxi-m") -> list[dict]:
+    """``_ceiling_case`` on seed 0 as benchmark rows: per k, the kept-first-view ceiling
+    and greedy + swap, as ratios to the exact optimum."""
+    r = _ceiling_case(kind, 0, robot, sensor, ks=range(2, 6))
+    if not r.get("rows"):
+        return [{"name": f"nbv {kind} {robot}+{sensor} ceiling", "value": "-", "unit": "",
+                 "target": "report", "note": r.get("failure", "")}]
+    out = []
+    for q in r["rows"]:
+        ex = f"{100 * q['exact']:.2f} %" + ("" if q["exact_optimal"] else
+                                           f" (not proven, bound {100 * q['exact_bound']:.2f})")
+        out.append({"name": f"nbv {kind} {robot}+{sensor} ceiling keeping the first view, "
+                            f"{q['k']} views", "value": q["ratio_first_exact"],
+                    "unit": "of the optimum", "target": ">=0.95 reachable",
+                    "note": f"ground truth, seed 0: exact optimum {ex}; first view alone "
+                            f"{100 * r['first_view']:.1f} %; with it kept: exact "
+                            f"{100 * q['first_exact']:.2f} %, greedy + swap "
+                            f"{q['ratio_first_greedy_swap']:.3f}; unconstrained greedy "
+                            f"{q['ratio_greedy']:.3f}, greedy + swap "
+                            f"{q['ratio_greedy_swap']:.3f} (docs/nbv.md, the ceiling)"})
+    return out
+
+
 def run() -> list[dict]:
     t0, c0 = time.perf_counter(), time.process_time()
     rows = []
@@ -618,6 +644,7 @@ def run() -> list[dict]:
     rows += _plan_1m_rows()
     rows += _loop_rows("wound-venous", "ur5e", "phoxi-m", "1-2", True)
     rows += _loop_rows("wound-pressure", "ur5e", "phoxi-m", "<=5", True)
+    rows += _ceiling_rows("wound-pressure", "ur5e", "phoxi-m")
     rows += _loop_rows("wound-undercut", "ur5e", "phoxi-m", "<=8", False)
     rows += _loop_rows("wound-venous", "ur3e", "d435i", "1-2", False)
     rows += _loop_rows("wound-pressure", "ur3e", "d435i", "<=5", False)

@@ -107,7 +107,7 @@ def test_gain_planner_chooses_the_view_of_the_hidden_face_and_stops():
         gp.covered[:] = True
         stop = gp.plan(np.array([[0.0, 0, 0.63]]))
         assert stop.base_T_cam is None and stop.counts["predicted_gain"] == 0
-        assert "predicted gain" in stop.why
+        assert "predicted gain" in stop.why and stop.stop == "complete"
 
 
 def test_completion_samples_and_unknown_mesh_of_a_half_carved_box():

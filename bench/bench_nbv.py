@@ -112,8 +112,9 @@ def _baseline(res, rig, cfg, kind: str, n: int, seed: int = 0):
         f = rig.capture(index=len(recs))
         recs.append(_Recording(f))
 
-        class _C:  # what evaluate_nbv needs of a cycle
+        class _C:  # what evaluate_nbv (and NbvResult.final_cloud) needs of a cycle
             frame = f
+            empty = False
         cycles.append(_C())
     out = NbvResult(cycles, [], 0, res.voi, np.zeros((0, 4, 4)), kind)
     if len(recs) >= 2:

@@ -76,8 +76,10 @@ def run() -> list[dict]:
             [{k: v for k, v in r.items() if k not in drop} for r in ser_rows]
         name = "batch.scan_rows_2_workers_vs_serial" if tag == "wound" else \
             "batch.rus_scan_rows_2_workers_vs_serial"
+        # the target is the quick RUS scan's (README); a wound row's work is a few seconds,
+        # most of it in threads one process already spreads over both cores: reported
         out.append({"name": name, "value": round(par / serial, 3), "unit": "ratio",
-                    "target": "<= 0.6",
+                    "target": "<= 0.6" if tag == "rus" else "reported",
                     "note": f"{n} {job} --quick rows{' (max_views 1)' if extra else ''}, seeds "
                             f"0-{n - 1}: 2 workers {par:.1f} s, one process {serial:.1f} s "
                             f"(the whole command each); a row: median {task_s[n // 2]:.1f} s "

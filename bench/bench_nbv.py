@@ -54,6 +54,20 @@ def _reach(rig):
     return arm_reach(arm.model, rig.tool_T_cam, arm.collider, rig.base_T_scene, arm.sensor)
 
 
+def _truth_visibility(sc, rig, cfg):
+    """The oracle's ground truth for a phantom and rig: the arm's reach, the evaluation
+    config, the wound samples (G, N), the (reachable views, samples) visibility matrix M and
+    the number of view directions tried."""
+    from surfcli.nbv.evaluation import NbvEvalConfig, visibility_matrix, wound_samples
+
+    reach = _reach(rig)
+    ecfg = NbvEvalConfig()
+    G, N = wound_samples(sc, ecfg.gt_samples)
+    _, M, n_dirs = visibility_matrix(sc, G, N, reach.check, rig.base_T_scene,
+                                     rig.camera.sensor, cfg.d_rec(), ecfg)
+    return reach, ecfg, G, N, M, n_dirs
+
+
 def _min_nb(rig, cfg):
     from surfcli.nbv import classification as cl
 
@@ -342,8 +356,7 @@ def _study_case(kind: str, seed: int, robot: str, sensor: str, max_views: int = 
     exact optimum of the candidate set (``surfcli.nbv.evaluation``'s MILP oracle) at the
     number of views NBV used, the fewest candidate views the oracle needs for the coverage
     NBV reached, accuracy, and the lowest planned camera (scene frame z)."""
-    from surfcli.nbv.evaluation import (NbvEvalConfig, evaluate_nbv, max_coverage_exact,
-                                        min_views_exact, visibility_matrix, wound_samples)
+    from surfcli.nbv.evaluation import evaluate_nbv, max_coverage_exact, min_views_exact
     from surfcli.nbv.loop import NbvConfig, run_nbv
     from surfcli.nbv.rigs import wound_rig_file
     from surfcli.rig.capture import CaptureConfig
@@ -373,11 +386,7 @@ def _study_case(kind: str, seed: int, robot: str, sensor: str, max_views: int = 
            "loop_s": round(wall, 1)}
     if res.failure or not res.cycles:
         return out
-    reach = _reach(rig)
-    ecfg = NbvEvalConfig()
-    G, N = wound_samples(sc, ecfg.gt_samples)
-    _, M, n_dirs = visibility_matrix(sc, G, N, reach.check, rig.base_T_scene,
-                                     rig.camera.sensor, cfg.d_rec(), ecfg)
+    reach, ecfg, G, N, M, n_dirs = _truth_visibility(sc, rig, cfg)
     seen = M.any(axis=0)
     ev = evaluate_nbv(res, sc, rig.base_T_scene, reach.check, rig.camera.sensor, cfg.d_rec(),
                       _min_nb(rig, cfg), ecfg, reachable=(seen, {"views": n_dirs,
@@ -424,8 +433,7 @@ def _ceiling_case(kind: str, seed: int, robot: str, sensor: str, ks=range(2, 7),
     the ceiling of any planner that keeps its first view. Shares of the reachable-visible
     wound samples (what some candidate view sees); ratios to the unconstrained optimum."""
     from surfcli.nbv.cover import greedy_cover, joint_cover
-    from surfcli.nbv.evaluation import (NbvEvalConfig, max_coverage_exact, views_see,
-                                        visibility_matrix, wound_samples)
+    from surfcli.nbv.evaluation import max_coverage_exact, views_see
     from surfcli.nbv.loop import NbvConfig, run_nbv
     from surfcli.nbv.rigs import wound_rig_file
     from surfcli.rig.capture import CaptureConfig
@@ -444,11 +452,7 @@ def _ceiling_case(kind: str, seed: int, robot: str, sensor: str, ks=range(2, 7),
         out["failure"] = res.failure or "no first view"
         return out
     S = np.linalg.inv(rig.base_T_scene)
-    reach = _reach(rig)
-    ecfg = NbvEvalConfig()
-    G, N = wound_samples(sc, ecfg.gt_samples)
-    _, M, n_dirs = visibility_matrix(sc, G, N, reach.check, rig.base_T_scene,
-                                     rig.camera.sensor, cfg.d_rec(), ecfg)
+    reach, ecfg, G, N, M, n_dirs = _truth_visibility(sc, rig, cfg)
     seen = M.any(axis=0)
     first = views_see(sc, G, N, S @ res.cycles[0].frame.base_T_cam, rig.camera.sensor,
                       ecfg)[0] & seen

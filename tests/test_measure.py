@@ -38,15 +38,16 @@ def cap_cloud(a=0.02, h=0.008, noise=0.0, seed=0, step=STEP):
     return np.column_stack((x, y, z)), col.astype(np.uint8), truth
 
 
-def pit_cloud(a=0.015, h=0.006):
+def pit_cloud(a=0.015, h=0.006, wall_to=None):
     """Flat skin with a cylindrical pit (radius a, depth h): skin and floor on the grid,
-    the wall sampled at 0.5 mm."""
+    the wall sampled at 0.5 mm from the rim down to ``wall_to`` (default: the floor)."""
     x, y = _grid()
     r = np.hypot(x, y)
     z = np.where(r < a, -h, 0.0)
-    n_t, n_z = int(2 * np.pi * a / STEP), int(h / STEP)
+    w = h if wall_to is None else wall_to
+    n_t, n_z = int(2 * np.pi * a / STEP), int(w / STEP)
     t, zz = np.meshgrid(np.linspace(0, 2 * np.pi, n_t, endpoint=False),
-                        np.linspace(-h, 0, n_z, endpoint=False)[1:], indexing="ij")
+                        np.linspace(-w, 0, n_z, endpoint=False)[1:], indexing="ij")
     wall = np.column_stack((a * np.cos(t.ravel()), a * np.sin(t.ravel()), zz.ravel()))
     pts = np.vstack((np.column_stack((x, y, z)), wall))
     col = np.vstack((np.where((r < a)[:, None], RED, SKIN), np.tile(RED, (len(wall), 1))))
@@ -485,16 +486,7 @@ def test_deep_pit_with_its_lip_recorded_one_sample_into_the_opening():
 def _undercut_pit(a=0.015, h=0.008, t=0.002):
     """A cylindrical pit of radius a and depth h undercut below a lip t deep: skin, floor and
     the lip's face recorded, the undercut wall under the lip not."""
-    x, y = _grid()
-    r = np.hypot(x, y)
-    z = np.where(r < a, -h, 0.0)
-    n_t, n_z = int(2 * np.pi * a / STEP), int(t / STEP)
-    tt, zz = np.meshgrid(np.linspace(0, 2 * np.pi, n_t, endpoint=False),
-                         np.linspace(-t, 0, n_z, endpoint=False)[1:], indexing="ij")
-    lip = np.column_stack((a * np.cos(tt.ravel()), a * np.sin(tt.ravel()), zz.ravel()))
-    pts = np.vstack((np.column_stack((x, y, z)), lip))
-    col = np.vstack((np.where((r < a)[:, None], RED, SKIN),
-                     np.tile(RED, (len(lip), 1)))).astype(np.uint8)
+    pts, col, _ = pit_cloud(a, h, wall_to=t)
     return pts, col
 
 

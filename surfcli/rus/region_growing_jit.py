@@ -716,6 +716,27 @@ def kth_sqdist(p32, rows, k):
     return out
 
 
+@njit(**_JIT)
+def _plane_split_pass(p, vind, left, right, cutfeat, cutval, inclusive):
+    """One pass of FLANN's planeSplit over ``vind[left..right]``: the points below
+    ``cutval`` on ``cutfeat`` (at or below it when ``inclusive``) swapped to the front, from
+    both ends inwards as FLANN swaps them; returns the index of the first other point."""
+    while True:
+        while left <= right and (p[vind[left], cutfeat] < cutval
+                                 or (inclusive and p[vind[left], cutfeat] == cutval)):
+            left += 1
+        while left <= right and (p[vind[right], cutfeat] > cutval
+                                 or (not inclusive and p[vind[right], cutfeat] == cutval)):
+            right -= 1
+        if left > right:
+            return left
+        tv = vind[left]
+        vind[left] = vind[right]
+        vind[right] = tv
+        left += 1
+        right -= 1
+
+
 @njit(**_JIT, aot="Tuple((i8[::1], i8[::1], i8[::1], i8[::1], i8[::1], i8[::1], f4[::1], "
                     "f4[::1]))(f4[:, ::1], i8)")
 def flann_tree_arrays(p, leaf_max_size):
@@ -796,34 +817,9 @@ def flann_tree_arrays(p, leaf_max_size):
                     cutfeat = d
                     cutval = np.float32((mn[d] + mx[d]) / half2)
             # planeSplit: x < cutval to the left, then x <= cutval after them
-            left, right = b0, b1 - 1
-            while True:
-                while left <= right and p[vind[left], cutfeat] < cutval:
-                    left += 1
-                while left <= right and p[vind[right], cutfeat] >= cutval:
-                    right -= 1
-                if left > right:
-                    break
-                tv = vind[left]
-                vind[left] = vind[right]
-                vind[right] = tv
-                left += 1
-                right -= 1
+            left = _plane_split_pass(p, vind, b0, b1 - 1, cutfeat, cutval, False)
             lim1 = left - b0
-            right = b1 - 1
-            while True:
-                while left <= right and p[vind[left], cutfeat] <= cutval:
-                    left += 1
-                while left <= right and p[vind[right], cutfeat] > cutval:
-                    right -= 1
-                if left > right:
-                    break
-                tv = vind[left]
-                vind[left] = vind[right]
-                vind[right] = tv
-                left += 1
-                right -= 1
-            lim2 = left - b0
+            lim2 = _plane_split_pass(p, vind, left, b1 - 1, cutfeat, cutval, True) - b0
             half = count // 2
             if lim1 > half:
                 idx = lim1

@@ -551,13 +551,18 @@ def ceiling_markdown(cases: list[dict]) -> str:
 def greedy_curve(M: np.ndarray, k: int) -> list[float]:
     """Greedy set cover on the bool (views, samples) matrix ``M``: the share of what any
     view sees after 1..k views."""
+    from surfcli.nbv.cover import greedy_cover
+
+    n = min(k, len(M))
     seen = M.any(axis=0)
+    if not seen.any():
+        return [0.0] * n
     cov = np.zeros(M.shape[1], bool)
     out = []
-    for _ in range(min(k, len(M))):
-        cov |= M[int(np.argmax((M & ~cov).sum(axis=1)))]
-        out.append(round(float(cov[seen].mean()), 4) if seen.any() else 0.0)
-    return out
+    for i in greedy_cover(M, n):
+        cov |= M[i]
+        out.append(round(float(cov[seen].mean()), 4))
+    return out + out[-1:] * (n - len(out))   # greedy stops once nothing is left to add
 
 
 def study(kinds=("wound-venous", "wound-pressure", "wound-undercut"), seeds=range(5),

@@ -13,6 +13,7 @@ names) and exits 1; the kernels then stay numba's.
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 import tempfile
@@ -27,8 +28,6 @@ def main(argv: list[str]) -> int:
     t0 = time.perf_counter()
     sys.path.insert(0, str(ROOT))
     os.environ["SURFCLI_KERNELS"] = "aot"  # the check below must see an existing extension
-    import importlib
-
     from surfcli.geometry import jit
 
     want = jit.kernels_hash()
@@ -41,7 +40,7 @@ def main(argv: list[str]) -> int:
         os.environ["NUMBA_CACHE_DIR"] = str(Path(tmp) / "numba-cache")
         try:
             with open(log, "w") as fh, _redirected(fh):
-                n, out = _build(jit, importlib, want, Path(tmp))
+                n, out = _build(jit, want, Path(tmp))
         except Exception as exc:  # noqa: BLE001 - any failure: one line, numba's JIT remains
             why = " ".join(str(exc).split())[:200]
             print(f"build_kernels: not built ({type(exc).__name__}: {why}; log "
@@ -58,7 +57,7 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def _build(jit, importlib, want: int, tmp: Path) -> tuple[int, Path]:
+def _build(jit, want: int, tmp: Path) -> tuple[int, Path]:
     for name in jit.AOT_MODULES:
         importlib.import_module(name)
     kernels = [k for k in jit._kernels if k.aot is not None]

@@ -9,6 +9,7 @@ import pytest
 
 from surfcli.errors import InputError, NoAnswerError
 from surfcli.measure.wound import measure_wound
+from surfcli.runs.jsonio import schema_name
 
 SKIN = np.array([205, 160, 140], np.uint8)
 RED = np.array([180, 35, 35], np.uint8)
@@ -533,7 +534,8 @@ def test_stage_takes_the_nbv_recordings_unseen_audit(tmp_path):
         run.ensure()
         (root / "nbv").mkdir()
         _write_cloud(root / "nbv" / "final.ply", pts, col)
-        (root / "nbv" / "summary.json").write_text(json.dumps({"unseen": {
+        (root / "nbv" / "summary.json").write_text(json.dumps({
+            "schema": schema_name("nbv-summary", 1), "unseen": {
             "unseen_depth_mm": depth, "reachable_share": 0.97 if depth > 2 else None,
             "volume_cm3": 10.3 if depth > 2 else 1.0}}))
         res = stage.run(run, stage.Config(figure=False))
@@ -545,3 +547,25 @@ def test_stage_takes_the_nbv_recordings_unseen_audit(tmp_path):
     res = stage.run(RunDir(tmp_path / "imp"), stage.Config(
         input=str(tmp_path / "run3.1" / "nbv" / "final.ply"), figure=False))
     assert res.body["complete"]
+
+
+def test_stage_refuses_a_malformed_nbv_summary(tmp_path, cli):
+    """A run whose nbv/summary.json is not JSON, or is another document, is refused (exit 2
+    from the command) instead of being measured as if it had no audit, and the run's
+    earlier measurement is kept."""
+    from surfcli.runs.rundir import RunDir
+
+    pts, col = _undercut_pit()
+    root = tmp_path / "run"
+    RunDir(root).ensure()
+    (root / "nbv").mkdir()
+    _write_cloud(root / "nbv" / "final.ply", pts, col)
+    (root / "measure").mkdir()
+    (root / "measure" / "measure.json").write_text("{}")
+    for text, says in (('{"unseen": {"unseen_depth_mm": 3.1', "not valid JSON"),
+                       (json.dumps({"schema": schema_name("eval", 1)}), "expected schema")):
+        (root / "nbv" / "summary.json").write_text(text)
+        r = cli("measure", root, "--no-figure")
+        assert r.code == 2, r.err
+        assert says in r.err and "Traceback" not in r.err
+        assert (root / "measure" / "measure.json").read_text() == "{}"

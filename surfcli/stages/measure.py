@@ -171,18 +171,16 @@ def run(run, config: Config) -> StageResult:
 
 def _unseen_audit(run) -> dict | None:
     """The NBV recording's unknown-space audit (``nbv/summary.json`` ``unseen``), or None
-    when the run has none (a recording without its views' rays cannot tell it)."""
-    import json
-
+    when the run has none (no NBV summary, or one written without the audit: a recording
+    without its views' rays cannot tell it). A summary that is not an NBV summary (bad JSON,
+    another schema) raises: completeness would otherwise be judged without it."""
     from surfcli.runs import layout
+    from surfcli.runs.jsonio import read_json
 
     path = run.path(layout.NBV_SUMMARY)
     if not path.is_file():
         return None
-    try:
-        a = json.loads(path.read_text()).get("unseen")
-    except (OSError, ValueError, AttributeError):
-        return None
+    a = read_json(path, "nbv-summary", 1).get("unseen")
     return a if isinstance(a, dict) and "unseen_depth_mm" in a else None
 
 

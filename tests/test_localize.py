@@ -272,6 +272,75 @@ def test_sweep_endpoints_of_a_rotated_rectangle():
         sweep_endpoints(np.column_stack([np.arange(5.0), np.arange(5.0)]))
 
 
+def _box_with_veil(rng, cam=(0.0, 0.0, 0.55), top=0.1, half=(0.2, 0.05), per_ray=6):
+    """A box 0.4 x 0.1 m, ``top`` high, on a table (base frame, 3 mm sampling), and a veil of
+    flying pixels: ``per_ray`` depths drawn uniformly between the box's top edge and the
+    table along each line of sight from ``cam`` through the top edge at x = +0.2 m (one per
+    3 mm of the edge). Returns points, colours, is_box, is_veil."""
+    tab = grid(200, 134, spacing=0.003, origin=(-0.3, -0.2))
+    inside = (np.abs(tab[:, 0]) <= half[0]) & (np.abs(tab[:, 1]) <= half[1])
+    tab = tab[~inside]
+    box = grid(134, 34, spacing=0.003, origin=(-half[0], -half[1]), z=top)
+    box = box[(box[:, 0] <= half[0] + 1e-9) & (box[:, 1] <= half[1] + 1e-9)]
+    cam = np.asarray(cam, float)
+    edge = np.column_stack([np.full(34, half[0]), np.linspace(-half[1], half[1], 34),
+                            np.full(34, top)])
+    t = rng.uniform(1.0, cam[2] / (cam[2] - top), (len(edge), per_ray))  # edge .. table
+    veil = (cam + (edge - cam)[:, None, :] * t[..., None]).reshape(-1, 3)
+    pts = np.vstack([tab, box, veil])
+    col = np.vstack([noisy_colors(rng, len(tab), (200, 200, 200), 2.0),
+                     noisy_colors(rng, len(box) + len(veil), (180, 120, 90), 2.0)])
+    n_t, n_b = len(tab), len(box)
+    is_box = np.r_[np.zeros(n_t, bool), np.ones(n_b, bool), np.zeros(len(veil), bool)]
+    is_veil = np.r_[np.zeros(n_t + n_b, bool), np.ones(len(veil), bool)]
+    return pts, col, is_box, is_veil
+
+
+def test_veil_points_are_the_line_of_sight_strands_not_the_surfaces(rng):
+    """Points strung along the lines of sight from the camera are veil; a flat top seen
+    at 0-25 deg and the table are not."""
+    from surfcli.rus.localize import veil_points
+
+    pts, _, is_box, is_veil = _box_with_veil(rng)
+    sub = is_box | is_veil
+    v = veil_points(pts[sub], (0.0, 0.0, 0.55), 84.3)
+    truth = is_veil[sub]
+    assert v[~truth].mean() < 0.01          # the box's top is kept (edge rows aside)
+    assert v[truth].mean() > 0.8            # most of the veil is found
+    far = truth & (pts[sub][:, 0] > 0.21)   # what would move the end point
+    assert v[far].mean() > 0.9
+    # a plane tilted 60 deg from the line of sight is a surface, not a veil
+    g = grid(40, 40, spacing=0.003, origin=(-0.06, -0.06))
+    tilt = np.radians(60)
+    plane = np.column_stack([g[:, 0] * np.cos(tilt), g[:, 1], 0.5 + g[:, 0] * np.sin(tilt)])
+    assert not veil_points(plane, (0.0, 0.0, 0.0), 84.3).any()
+
+
+def test_endpoint_veil_keeps_the_sweep_on_the_subject(rng):
+    """A box whose far end trails a veil of flying pixels to the table: the paper's hull
+    ends 2-4 cm past the box, the hull without the veil at the box's end; a base-frame
+    cloud (no single viewpoint) keeps the paper's hull."""
+    from surfcli.geometry.transforms import inv, look_at
+
+    pts, col, is_box, _ = _box_with_veil(rng)
+    base_T_cam = look_at((0.0, 0.0, 0.55), (0.0, 0.0, 0.0))
+    pts_cam = pts @ inv(base_T_cam)[:3, :3].T + inv(base_T_cam)[:3, 3]
+    plain = localize_cloud(Cloud(pts_cam, col), base_T_cam, LocalizeConfig())
+    veil = localize_cloud(Cloud(pts_cam, col), base_T_cam,
+                          LocalizeConfig(endpoint_veil_deg=84.3))
+    assert plain.frame == veil.frame == "base"
+    ends = lambda r: sorted([r.start[0], r.end[0]])  # noqa: E731
+    assert ends(plain)[1] > 0.215
+    assert ends(veil)[1] == pytest.approx(0.2, abs=0.006)
+    assert ends(veil)[0] == pytest.approx(ends(plain)[0], abs=1e-9)   # no veil there
+    assert veil.support["endpoint_veil_points"] > 0
+    np.testing.assert_array_equal(plain.subject_mask, veil.subject_mask)
+    base = localize_cloud(Cloud(pts, col), np.eye(4), LocalizeConfig(endpoint_veil_deg=84.3))
+    assert "endpoint_veil_points" not in base.support
+    with pytest.raises(InputError, match="endpoint_veil_deg"):
+        LocalizeConfig(endpoint_veil_deg=90.0)
+
+
 # --- the stage on synthetic scenes ----------------------------------------------------------
 
 def test_localize_synthetic_leg_in_base_and_camera_frames(rng):

@@ -195,6 +195,18 @@ class LocalizeConfig:
     as the edges, so no intrinsics are needed): 2 % is about 13 pixels of a 640-pixel
     image."""
 
+    endpoint_veil_deg: float | None = None
+    """Camera clouds only: subject points whose surface (the plane through their
+    ``endpoint_veil_neighbours`` nearest subject points) meets their line of sight at more
+    than this incidence angle are left out of the §III-D hull: flying pixels (a depth
+    between the two sides of a depth jump) line up along the line of sight from the
+    subject's silhouette and would carry the sweep's end points past the subject's ends
+    (PCL's ``ShadowPoints`` filter rejects the same points, at |n·v| < 0.1, i.e. 84.3 deg).
+    None: the paper's hull of every point."""
+
+    endpoint_veil_neighbours: int = 8
+    """Subject points in the local plane fit of ``endpoint_veil_deg``."""
+
     ransac_iterations: int = 500
     """Plane hypotheses of the RANSAC."""
 
@@ -231,7 +243,11 @@ class LocalizeConfig:
                   (self.subject_max_border_fraction is None or
                    0.0 <= self.subject_max_border_fraction <= 1.0,
                    "subject_max_border_fraction must be in [0, 1]"),
-                  (0.0 < self.border_band < 0.5, "border_band must be in (0, 0.5)")]
+                  (0.0 < self.border_band < 0.5, "border_band must be in (0, 0.5)"),
+                  (self.endpoint_veil_deg is None or 0.0 < self.endpoint_veil_deg < 90.0,
+                   "endpoint_veil_deg must be in (0, 90) or none"),
+                  (self.endpoint_veil_neighbours >= 3,
+                   "endpoint_veil_neighbours must be >= 3")]
         for ok, msg in checks:
             if not ok:
                 raise InputError(f"localize config: {msg}")
@@ -611,9 +627,16 @@ def localize_cloud(cloud: Cloud | CheckedCloud, base_T_cloud: np.ndarray | None 
     sub_pts = pts[subject_mask]
     lap("select")
 
-    # 8. §III-D
+    # 8. §III-D (with the line-of-sight veil left out when asked)
+    hull_pts = sub_pts
+    if cfg.endpoint_veil_deg is not None and _is_camera_frame(base_T_cloud):
+        veil = veil_points(sub_pts, frame_T_input[:3, 3], cfg.endpoint_veil_deg,
+                           cfg.endpoint_veil_neighbours)
+        support_info["endpoint_veil_points"] = int(veil.sum())
+        if (~veil).sum() >= 3:
+            hull_pts = sub_pts[~veil]
     try:
-        ep = sweep_endpoints(sub_pts[:, :2])
+        ep = sweep_endpoints(hull_pts[:, :2])
     except ValueError as exc:
         raise NoAnswerError(f"the subject cluster has no 2D extent ({exc})") from None
     z_top = float(sub_pts[:, 2].max())
@@ -664,6 +687,36 @@ def localize_cloud(cloud: Cloud | CheckedCloud, base_T_cloud: np.ndarray | None 
         support_offset=None if plane is None else float(plane.offset),
         clusters=clusters, n_input_points=n_given, config=cfg, timings=timings,
         support=support_info)
+
+
+def veil_points(pts: np.ndarray, viewpoint: np.ndarray, max_incidence_deg: float,
+                k: int = 8) -> np.ndarray:
+    """(n,) bool: points whose local surface meets the line of sight from ``viewpoint`` at
+    more than ``max_incidence_deg``.
+
+    The surface at a point is the least-squares plane through it and its ``k`` nearest
+    neighbours among ``pts`` (the smallest-eigenvalue eigenvector of their covariance); the
+    incidence angle is that between the plane's normal and the ray from the viewpoint. A
+    row of flying pixels lies along the rays through a silhouette, so its plane contains
+    them (incidence near 90 deg), while a surface the sensor resolves faces it (real
+    surfaces at such grazing angles are also dropped, as a ``ShadowPoints`` filter does)."""
+    from surfcli.rus.region_growing import knn_graph
+
+    pts = np.asarray(pts, float)
+    n = len(pts)
+    out = np.zeros(n, bool)
+    if n < 4:
+        return out
+    idx = knn_graph(pts, min(k + 1, n), exact_cuts=None).index
+    nb = pts[np.where(idx >= 0, idx, np.arange(n)[:, None])]                                            # (n, kk, 3), itself first
+    d = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", d, d)
+    _, vec = np.linalg.eigh(cov)
+    normal = vec[:, :, 0]
+    ray = pts - np.asarray(viewpoint, float)
+    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+    cos_inc = np.abs(np.einsum("ni,ni->n", normal, ray))
+    return cos_inc < np.cos(np.radians(max_incidence_deg))
 
 
 def _is_camera_frame(base_T_cloud: np.ndarray | None) -> bool:

@@ -333,10 +333,10 @@ def test_endpoint_veil_keeps_the_sweep_on_the_subject(rng):
     assert ends(plain)[1] > 0.215
     assert ends(veil)[1] == pytest.approx(0.2, abs=0.006)
     assert ends(veil)[0] == pytest.approx(ends(plain)[0], abs=1e-9)   # no veil there
-    assert veil.support["endpoint_veil_points"] > 0
+    assert veil.endpoint_veil_points > 0 and plain.endpoint_veil_points is None
     np.testing.assert_array_equal(plain.subject_mask, veil.subject_mask)
     base = localize_cloud(Cloud(pts, col), np.eye(4), LocalizeConfig(endpoint_veil_deg=84.3))
-    assert "endpoint_veil_points" not in base.support
+    assert base.endpoint_veil_points is None and "endpoint_veil_points" not in base.summary()
     with pytest.raises(InputError, match="endpoint_veil_deg"):
         LocalizeConfig(endpoint_veil_deg=90.0)
 
@@ -645,6 +645,13 @@ def test_command_input_file_and_its_errors(localize_cli, tmp_path, rng):
     assert r.code == 1 and "minimum size" in r.err and "Traceback" not in r.err
     r = localize_cli("localize", tmp_path / "r6", "--input", f, "--alpha", "3")
     assert r.code == 2 and "alpha" in r.err
+    r = localize_cli("localize", tmp_path / "r7", "--input", f, "--endpoint-veil", "90")
+    assert r.code == 2 and "endpoint_veil_deg" in r.err and not (tmp_path / "r7").exists()
+    # a base-frame file has no single viewpoint: the veil rule does not apply, said so
+    r = localize_cli("localize", tmp_path / "r8", "--input", f, "--input-frame", "base",
+                     "--endpoint-veil", "84.3", "--json")
+    assert r.code == 0 and "endpoint_veil_points" not in json.loads(r.out)
+    assert "endpoint veil rule not applied" in r.err
 
 
 def test_command_capture_choice_errors(localize_cli, tmp_path):

@@ -23,6 +23,7 @@ from surfcli.stages.localize import Config
 @field_option(L, "min_cluster_size", "--min-cluster-size", type=int)
 @field_option(L, "alpha", "--alpha", type=float)
 @field_option(L, "curvature_term", "--curvature-term", type=click.Choice(["sum", "mean"]))
+@field_option(L, "endpoint_veil_deg", "--endpoint-veil", type=float, metavar="DEG")
 @click.option("--keep-support", is_flag=True,
               help="Let Eq. 1 choose among all clusters, the supporting plane included "
                    "(the paper's rule alone).")
@@ -34,7 +35,7 @@ from surfcli.stages.localize import Config
 @json_option
 def localize(run_dir, capture, input, units, frames, input_frame, voxel_m, distance_threshold_m,
              point_color_threshold, region_color_threshold, min_cluster_size, alpha,
-             curvature_term, keep_support, figure, sweep_height_m, seed, as_json) -> None:
+             curvature_term, endpoint_veil_deg, keep_support, figure, sweep_height_m, seed, as_json) -> None:
     """Cluster the cloud, select the subject (Eq. 1) and write RUN_DIR/localize/.
 
     Outputs: clusters.ply (downsampled cloud with label, curvature, subject), subject.ply,
@@ -58,6 +59,7 @@ def localize(run_dir, capture, input, units, frames, input_frame, voxel_m, dista
             point_color_threshold=point_color_threshold,
             region_color_threshold=region_color_threshold, min_cluster_size=min_cluster_size,
             alpha=alpha, curvature_term=curvature_term, seed=seed,
+            endpoint_veil_deg=endpoint_veil_deg,
             **({"exclude_support": False} if keep_support else {}))
     result = stage.run(RunDir(run_dir), Config(capture=capture, input=input, units=units,
                                                frames=frames,

@@ -361,6 +361,7 @@ class LocalizeResult:
     config: LocalizeConfig
     timings: dict[str, float] = field(default_factory=dict)
     support: dict[str, Any] = field(default_factory=dict)
+    endpoint_veil_points: int | None = None
 
     @property
     def n_clusters(self) -> int:
@@ -390,6 +391,8 @@ class LocalizeResult:
             "support_plane": None if self.support_normal is None else
             {"normal": self.support_normal, "offset": self.support_offset, **self.support},
             "clusters": [c.to_dict() for c in self.clusters],
+            **({} if self.endpoint_veil_points is None else
+               {"endpoint_veil_points": self.endpoint_veil_points}),
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
         }
 
@@ -628,11 +631,11 @@ def localize_cloud(cloud: Cloud | CheckedCloud, base_T_cloud: np.ndarray | None 
     lap("select")
 
     # 8. §III-D (with the line-of-sight veil left out when asked)
-    hull_pts = sub_pts
+    hull_pts, n_veil = sub_pts, None
     if cfg.endpoint_veil_deg is not None and _is_camera_frame(base_T_cloud):
         veil = veil_points(sub_pts, frame_T_input[:3, 3], cfg.endpoint_veil_deg,
                            cfg.endpoint_veil_neighbours)
-        support_info["endpoint_veil_points"] = int(veil.sum())
+        n_veil = int(veil.sum())
         if (~veil).sum() >= 3:
             hull_pts = sub_pts[~veil]
     try:
@@ -686,7 +689,7 @@ def localize_cloud(cloud: Cloud | CheckedCloud, base_T_cloud: np.ndarray | None 
         support_normal=None if plane is None else plane.normal,
         support_offset=None if plane is None else float(plane.offset),
         clusters=clusters, n_input_points=n_given, config=cfg, timings=timings,
-        support=support_info)
+        support=support_info, endpoint_veil_points=n_veil)
 
 
 def veil_points(pts: np.ndarray, viewpoint: np.ndarray, max_incidence_deg: float,

@@ -119,9 +119,18 @@ def run(run, config: Config) -> StageResult:
     if result.frame == "base":
         rows.append(("sweep", f"{run.path(layout.LOCALIZE_TRAJECTORY)} "
                               f"({config.sweep_height_m:g} m above the top)"))
+    warnings = []
+    if cfg.endpoint_veil_deg is not None:
+        if result.endpoint_veil_points is None:
+            warnings.append("endpoint veil rule not applied: the cloud is in the base frame "
+                            "or merged from several frames, so it has no single viewpoint")
+            console.warn(f"localize: {warnings[-1]}")
+        else:
+            rows.append(("endpoint veil", f"{result.endpoint_veil_points:,} points left out "
+                                          "of the hull"))
     return StageResult("localize", out,
                        {**summary, "source": source, "files": {f.name: str(f) for f in files}},
-                       "localize", rows, files=files)
+                       "localize", rows, files=files, warnings=warnings)
 
 
 def _write_sweep(path: Path, result, base_T_scene, height_m: float, step_m: float) -> Path:

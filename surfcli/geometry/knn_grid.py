@@ -25,9 +25,8 @@ def knn_distances(points: np.ndarray, queries: np.ndarray, k: int, tree=None) ->
     """(q, k) ascending distances from each of ``queries`` (q, 3) to its ``k`` nearest
     ``points`` (n, 3), n >= k >= 1 (a query that is one of the points has distance 0 first),
     as ``cKDTree(points).query(queries, k)[0]``. ``tree``: a cKDTree of ``points``, if one
-    exists (it sizes the cells)."""
-    from scipy.spatial import cKDTree
-
+    exists (it sizes the cells); without it the cells are sized by a first, coarse grid
+    search of the sample (no scipy import)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     queries = np.ascontiguousarray(queries, dtype=np.float64)
     n, k = len(points), int(k)
@@ -41,20 +40,28 @@ def knn_distances(points: np.ndarray, queries: np.ndarray, k: int, tree=None) ->
     ext = points.max(axis=0) - lo
     # cell edge: 0.6 times the median k-th neighbour distance of a seeded sample of points,
     # so that a search ends after a shell or two (the result does not depend on it)
-    if tree is None:
-        tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
     sample = points[np.random.default_rng(0).choice(n, min(n, 256), replace=False)]
-    dk = np.asarray(tree.query(sample, k)[0]).reshape(len(sample), -1)[:, -1]
+    if tree is not None:
+        dk = np.asarray(tree.query(sample, k)[0]).reshape(len(sample), -1)[:, -1]
+    else:  # the same distances by a grid of about one point per cell
+        h0 = float(ext.max()) / max(n, 1) ** (1.0 / 3.0)
+        dk = _knn(points, sample, k, lo, *_dense_grid(ext, h0, n))[:, -1]
     h = 0.6 * float(np.median(dk))
+    return _knn(points, queries, k, lo, *_dense_grid(ext, h, n))
+
+
+def _dense_grid(ext: np.ndarray, h: float, n: int) -> tuple[float, np.ndarray]:
+    """(cell edge, cells per axis) of a dense grid of edge ``h`` over the extent ``ext``
+    (a degenerate ``h``: 1/64 of the largest side), doubled until it has at most
+    max(8 n, 65536) cells."""
     if not h > 0:
         h = float(ext.max()) / 64 if ext.max() > 0 else 1.0
     while np.prod(np.floor(ext / h) + 1) > max(8 * n, 1 << 16):  # a dense grid of cells
         h *= 2.0
-    dims = (np.floor(ext / h) + 1).astype(np.int64)
-    return _knn(points, queries, k, lo, h, dims)
+    return h, (np.floor(ext / h) + 1).astype(np.int64)
 
 
-@njit(**_JIT)
+@njit(**_JIT, aot="f8[:, ::1](f8[:, ::1], f8[:, ::1], i8, f8[::1], f8, i8[::1])")
 def _knn(pts, qs, k, lo, h, dims):
     n = pts.shape[0]
     d0, d1, d2 = dims[0], dims[1], dims[2]

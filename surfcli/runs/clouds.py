@@ -91,12 +91,17 @@ def median_spacing(points: np.ndarray, seed: int = 0) -> float:
     by the largest coordinate difference, to a seeded random point: a cube of the cloud at its
     full density; were that point a stray outlier, the patch is still its 20000 nearest
     surface points). A KD-tree over a million points would cost about a second on every
-    read; the patch costs ~0.15 s."""
-    from scipy.spatial import cKDTree
+    read; the patch costs ~0.15 s. The distances are cKDTree's, bit for bit, from a compiled
+    grid search (:func:`surfcli.geometry.knn_grid.knn_distances`; no scipy import)."""
+    from surfcli.geometry.knn_grid import knn_distances
 
     def spacing(sub: np.ndarray) -> float:
-        d, _ = cKDTree(sub).query(sub, k=2)
-        nn = d[:, 1]
+        if len(sub) < 2:  # no other point: cKDTree's infinite distance, or nothing
+            return float("inf") if len(sub) else 0.0
+        sub = np.asarray(sub, dtype=np.float64)
+        if sub.shape[1] < 3:  # zero coordinates add nothing to the squared distance
+            sub = np.hstack([sub, np.zeros((len(sub), 3 - sub.shape[1]))])
+        nn = knn_distances(sub, sub, 2)[:, 1]
         nn = nn[nn > 0]  # duplicate points do not say how far apart the samples are
         return float(np.median(nn)) if nn.size else 0.0
 

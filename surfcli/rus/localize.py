@@ -758,8 +758,7 @@ def _nothing_plausible(reasons: list[str | None], n_pts: np.ndarray,
 def _split_support(labels, n_clusters, pts, knn, plane, cfg):
     """``LocalizeConfig.split_support``: new labels for the raised, connected parts of the
     clusters that are mostly the support plane. Returns (labels, {new label: old label})."""
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
+    from surfcli.rus.region_growing_jit import connected_components
 
     h = plane.signed_distance(pts)
     on_plane = np.abs(h) <= cfg.support_distance_m
@@ -782,8 +781,9 @@ def _split_support(labels, n_clusters, pts, knn, plane, cfg):
     local[idx] = np.arange(len(idx))
     rows = np.repeat(np.arange(len(idx)), nb.shape[1])[same.ravel()]
     cols = local[nb.ravel()[same.ravel()]]
-    g = csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(len(idx), len(idx)))
-    _, comp = connected_components(g, directed=False)
+    # components numbered by their lowest candidate, as scipy's csgraph numbers them
+    comp = connected_components(len(idx), np.ascontiguousarray(rows, np.int64),
+                                np.ascontiguousarray(cols, np.int64))
     sizes = np.bincount(comp)
     labels = labels.copy()
     split_from: dict[int, int] = {}

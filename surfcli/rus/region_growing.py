@@ -145,34 +145,32 @@ def _grid_knn_graph(p32: np.ndarray, k: int, cuts: list[int] | None):
         if cuts is not None:
             _flann_tie_order(p32, idx, d2, [c for c in cuts if c < n])
         return np.ascontiguousarray(idx[:, :k]), np.ascontiguousarray(d2[:, :k])
-    cache: dict = {}  # scipy's tree, built at most once for the rows searched by it
-    idx, d2, tail = _grid_knn(p32, k, cache=cache)
+    idx, d2, tail = _grid_knn(p32, k)
     wide = np.flatnonzero(tail == d2[:, k - 1])
     tree = None
     if cuts is not None:
         tree = _flann_tie_order(p32, idx, d2, [c for c in cuts if c < k], skip=wide)
     if wide.size:
-        w_i, w_d = _wide_rows(p32, wide, k, cuts, tree, cache)
+        w_i, w_d = _wide_rows(p32, wide, k, cuts, tree)
         idx[wide], d2[wide] = w_i, w_d
     return idx, d2
 
 
-def _wide_rows(p32, rows, k, cuts, tree=None, cache=None):
+def _wide_rows(p32, rows, k, cuts, tree=None):
     """The first k neighbours of ``rows``, whose distance plateau reaches past the k-th
-    place, from a kd-tree search wide enough to hold the whole plateau, ranked by FLANN's
-    distance (stable: equal distances in the kd-tree's order) and with FLANN's tie order
-    at the cuts; (index, sqdist) of shape (len(rows), k)."""
+    place, from an exact search (:func:`_exact_knn_rows`) wide enough to hold the whole
+    plateau, ranked by FLANN's distance (stable: equal distances in the search's order)
+    and with FLANN's tie order at the cuts; (index, sqdist) of shape (len(rows), k)."""
     n = len(p32)
     kk = min(n, 2 * (k + 1))
-    idx, d2 = _rank_by_flann_distance(p32, _knn_search(p32, kk, "scipy", rows=rows,
-                                                       cache=cache), rows=rows)
+    idx, d2 = _rank_by_flann_distance(p32, _exact_knn_rows(p32, kk, rows), rows=rows)
     while kk < n:
         w = np.flatnonzero(d2[:, kk - 1] <= d2[:, k - 1])
         if w.size == 0:
             break
         kk = min(n, 2 * kk)
-        idx_w, d2_w = _rank_by_flann_distance(
-            p32, _knn_search(p32, kk, "scipy", rows=rows[w], cache=cache), rows=rows[w])
+        idx_w, d2_w = _rank_by_flann_distance(p32, _exact_knn_rows(p32, kk, rows[w]),
+                                              rows=rows[w])
         m = len(rows)
         idx = np.concatenate([idx, np.zeros((m, kk - idx.shape[1]), idx.dtype)], axis=1)
         d2 = np.concatenate([d2, np.full((m, kk - d2.shape[1]), np.inf, np.float32)], axis=1)
@@ -217,7 +215,7 @@ _GRID_SAMPLE = 64
 """Points whose k-th neighbour distance sets the grid's cell size (:func:`_grid_knn`)."""
 
 
-def _grid_knn(p32: np.ndarray, k: int, threads: int = 2, cache: dict | None = None):
+def _grid_knn(p32: np.ndarray, k: int, threads: int = 2):
     """(n, k) neighbour indices and FLANN float32 squared distances, nearest first (equal
     distances: lower index first), by an exact search on a uniform grid, and (n,) the
     distance of the (k + 1)-th neighbour (inf when k = n).
@@ -228,8 +226,8 @@ def _grid_knn(p32: np.ndarray, k: int, threads: int = 2, cache: dict | None = No
     cells; its list is kept where it is provably exact (the (k + 1)-th distance is less than
     the distance from the point to the outside of the cells searched, see
     :func:`surfcli.rus.region_growing_jit.grid_knn_cells`); the other rows are searched
-    again over the 125 cells around them, and what remains (isolated points) with scipy's
-    kd-tree, ranked the same way. Two threads share the cells (the compiled loop releases
+    again over the 125 cells around them, and what remains (isolated points) by
+    :func:`_exact_knn_rows`, ranked the same way. Two threads share the cells (the compiled loop releases
     the GIL); each row is computed by one thread alone, so the result does not depend on
     their timing."""
     from concurrent.futures import ThreadPoolExecutor
@@ -248,7 +246,7 @@ def _grid_knn(p32: np.ndarray, k: int, threads: int = 2, cache: dict | None = No
     origin = p64.min(axis=0)
     span = p64.max(axis=0) - origin
     if not size > 0 or np.any(span / size > 1.0e6):  # degenerate or absurdly fine grid
-        _fill_ranked_by_index(p32, np.arange(n), kr, out_i, out_d, tail, cache)
+        _fill_ranked_by_index(p32, np.arange(n), kr, out_i, out_d, tail)
         return out_i, out_d, tail
     cell = np.floor((p64 - origin) / size).astype(np.int64)
     dims = cell.max(axis=0) + 1
@@ -273,34 +271,46 @@ def _grid_knn(p32: np.ndarray, k: int, threads: int = 2, cache: dict | None = No
             break
     bad = np.flatnonzero(todo)
     if bad.size:
-        _fill_ranked_by_index(p32, bad, kr, out_i, out_d, tail, cache)
+        _fill_ranked_by_index(p32, bad, kr, out_i, out_d, tail)
     return out_i, out_d, tail
 
 
-def _fill_ranked_by_index(p32, rows, kr, out_i, out_d, tail, cache=None):
+def _fill_ranked_by_index(p32, rows, kr, out_i, out_d, tail):
     """Rows ``rows`` of ``out_i``, ``out_d`` (their first k neighbours) and ``tail`` (the
     (k + 1)-th distance, when ``kr`` = k + 1) by :func:`_ranked_by_index`."""
     k = out_i.shape[1]
-    bi, bd = _ranked_by_index(p32, rows, kr, cache)
+    bi, bd = _ranked_by_index(p32, rows, kr)
     out_i[rows], out_d[rows] = bi[:, :k], bd[:, :k]
     if kr > k:
         tail[rows] = bd[:, k]
 
 
-def _ranked_by_index(p32: np.ndarray, rows: np.ndarray, k: int, cache: dict | None = None):
-    """The k nearest neighbours of ``rows`` by scipy's kd-tree, ranked by FLANN's distance
-    with equal distances in index order (as :func:`_grid_knn` ranks them); (index, d2)."""
-    bi, bd = _rank_by_flann_distance(p32, _knn_search(p32, k, "scipy", rows=rows, cache=cache),
-                                     rows=rows)
+def _ranked_by_index(p32: np.ndarray, rows: np.ndarray, k: int):
+    """The k nearest neighbours of ``rows`` by :func:`_exact_knn_rows`, ranked by FLANN's
+    distance with equal distances in index order (as :func:`_grid_knn` ranks them);
+    (index, d2)."""
+    bi, bd = _rank_by_flann_distance(p32, _exact_knn_rows(p32, k, rows), rows=rows)
     o = np.lexsort((bi, bd))
     return np.take_along_axis(bi, o, 1), np.take_along_axis(bd, o, 1)
 
 
+def _exact_knn_rows(p32: np.ndarray, k: int, rows: np.ndarray) -> np.ndarray:
+    """(len(rows), k) int64 indices of the k nearest points of ``rows``, nearest first by
+    the float64 distance cKDTree ranks by (over ``p32`` widened to float64), equal distances
+    in index order: a compiled brute force
+    (:func:`surfcli.rus.region_growing_jit.knn_rows_brute`), for the few rows the grid
+    search leaves (isolated points, distance plateaus past the k-th place)."""
+    from surfcli.rus import region_growing_jit as jit
+
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    if not jit.HAVE_NUMBA:
+        return _knn_search(p32, k, "scipy", rows=rows)
+    return jit.knn_rows_brute(np.ascontiguousarray(p32, dtype=np.float32), rows, int(k))
+
+
 def _knn_search(p32: np.ndarray, k: int, backend: str,
-                rows: np.ndarray | None = None, cache: dict | None = None) -> np.ndarray:
-    """(n or len(rows), k) int64 neighbour indices of the (query) points, nearest first.
-    ``cache``: a dict in which scipy's tree of ``p32`` is kept for later searches of the
-    same points."""
+                rows: np.ndarray | None = None) -> np.ndarray:
+    """(n or len(rows), k) int64 neighbour indices of the (query) points, nearest first."""
     q = p32 if rows is None else p32[rows]
     if backend == "open3d":
         import open3d as o3d
@@ -311,11 +321,7 @@ def _knn_search(p32: np.ndarray, k: int, backend: str,
         return idx.numpy().reshape(len(q), k).astype(np.int64)
     from scipy.spatial import cKDTree
 
-    tree = None if cache is None else cache.get("ckdtree")
-    if tree is None:
-        tree = cKDTree(p32.astype(np.float64))
-        if cache is not None:
-            cache["ckdtree"] = tree
+    tree = cKDTree(p32.astype(np.float64))
     _, i = tree.query(q.astype(np.float64), k=k, workers=-1)
     return np.asarray(i, np.int64).reshape(len(q), k)
 

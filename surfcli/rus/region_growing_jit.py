@@ -716,6 +716,77 @@ def kth_sqdist(p32, rows, k):
     return out
 
 
+@njit(**_JIT, aot="i8[:, ::1](f4[:, ::1], i8[::1], i8)")
+def knn_rows_brute(p32, rows, k):
+    """(len(rows), k) indices of the k nearest points of each of ``rows``, by brute force,
+    ranked by the float64 squared distance ``((0 + dx²) + dy²) + dz²`` of the float64
+    coordinates (cKDTree's, over ``p32`` widened to float64), equal distances in index
+    order; 1 <= k <= n."""
+    n = len(p32)
+    out = np.empty((len(rows), k), np.int64)
+    d = np.empty(n)
+    cand = np.empty(n, np.int64)
+    for r in range(len(rows)):
+        q = rows[r]
+        x, y, z = float(p32[q, 0]), float(p32[q, 1]), float(p32[q, 2])
+        for j in range(n):
+            dx = x - float(p32[j, 0])
+            dy = y - float(p32[j, 1])
+            dz = z - float(p32[j, 2])
+            s = 0.0 + dx * dx
+            s = s + dy * dy
+            d[j] = s + dz * dz
+        kth = np.partition(d, k - 1)[k - 1]
+        m = 0
+        for j in range(n):  # the nearer ones, then the lowest-index ones at the k-th value
+            if d[j] < kth:
+                cand[m] = j
+                m += 1
+        for j in range(n):
+            if m == k:
+                break
+            if d[j] == kth:
+                cand[m] = j
+                m += 1
+        sel = cand[:k]
+        o = np.argsort(d[sel], kind="mergesort")  # stable: equal distances in index order
+        for t in range(k):
+            out[r, t] = sel[o[t]]
+    return out
+
+
+@njit(**_JIT, aot="i8[::1](i8, i8[::1], i8[::1])")
+def connected_components(n, rows, cols):
+    """(n,) component label of each node of the undirected graph with edges rows[i]-cols[i],
+    components numbered in the order of their lowest node, as
+    ``scipy.sparse.csgraph.connected_components(..., directed=False)`` numbers them
+    (union-find with path halving)."""
+    parent = np.arange(n)
+    for e in range(len(rows)):
+        a, b = rows[e], cols[e]
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a < b:
+            parent[b] = a
+        elif b < a:
+            parent[a] = b
+    label = np.full(n, -1, np.int64)
+    m = 0
+    for v in range(n):  # roots are the lowest nodes of their components: met first
+        r = v
+        while parent[r] != r:
+            r = parent[r]
+        if label[r] < 0:
+            label[r] = m
+            m += 1
+        label[v] = label[r]
+    return label
+
+
 @njit(**_JIT)
 def _plane_split_pass(p, vind, left, right, cutfeat, cutval, inclusive):
     """One pass of FLANN's planeSplit over ``vind[left..right]``: the points below

@@ -50,20 +50,28 @@ class SweepEndpoints:
 
 
 def convex_hull_2d(xy: np.ndarray) -> np.ndarray:
-    """(k, 2) counter-clockwise convex hull of (n, 2) points (Qhull).
+    """(k, 2) counter-clockwise convex hull of (n, 2) points, the vertices in Qhull's order
+    (``scipy.spatial.ConvexHull``): replayed without scipy by
+    :func:`surfcli.geometry.qhull2d.hull_vertices`, or by Qhull itself where points lie
+    within rounding of an edge's line (collinear points), which Qhull resolves by merging.
 
     Raises
     ------
     ValueError
         Fewer than 3 points, or all points on a line.
     """
-    from scipy.spatial import ConvexHull, QhullError
+    from surfcli.geometry.qhull2d import hull_vertices
 
     xy = np.asarray(xy, dtype=np.float64)
     if xy.ndim != 2 or xy.shape[1] != 2:
         raise ValueError(f"xy must be (n, 2), got {xy.shape}")
     if len(xy) < 3:
         raise ValueError(f"a 2D hull needs at least 3 points, got {len(xy)}")
+    vertices = hull_vertices(xy)
+    if vertices is not None:
+        return xy[vertices]
+    from scipy.spatial import ConvexHull, QhullError
+
     try:
         hull = ConvexHull(xy)
     except QhullError:

@@ -29,6 +29,8 @@ from surfcli.geometry.voxel_grid import voxel_downsample
 from surfcli.runs.clouds import read_cloud
 from surfcli.rus.flann_ties import flann_tree
 from surfcli.rus.region_growing import knn_graph, region_growing_rgb
+from surfcli.geometry.knn_grid import knn_distances
+from surfcli.rus.region_growing_jit import connected_components, knn_rows_brute
 
 c = read_cloud(sys.argv[1])
 v = voxel_downsample(c.points, c.colors, 0.005)
@@ -39,11 +41,16 @@ rg = region_growing_rgb(v.points, v.colors, knn=knn, distance_threshold_m=0.05,
 d = v.points[:, :2] @ np.random.default_rng(1).normal(size=(2, 40))
 offsets = np.linspace(-0.01, 0.01, 40)
 t = flann_tree(v.points.astype(np.float32))
+p32 = np.ascontiguousarray(v.points, dtype=np.float32)
+rows = np.arange(0, len(p32), 97, dtype=np.int64)
+nb = knn.index[:, 1:4].ravel()
 out = dict(points=c.points, colors=c.colors, index=knn.index, d2=knn.sqdist, segments=rg.segments,
            labels=rg.labels, curvature=surface_variation(v.points, knn.index[:, :30]),
            curvature_wide=surface_variation(v.points, knn.index, k=50),
            within_c=count_within(np.ascontiguousarray(d), offsets, 0.002),
            within_f=count_within(np.asfortranarray(d), offsets, 0.002),
+           nn=knn_distances(v.points, v.points, 2), brute=knn_rows_brute(p32, rows, 40),
+           comp=connected_components(len(p32), np.repeat(np.arange(len(p32)), 3), nb),
            **{f"tree_{k}": np.asarray(getattr(t, k)) for k in
               ("position", "leaf", "parent", "side", "depth", "divfeat", "divlow", "divhigh")})
 np.savez(sys.argv[2], **out)
@@ -112,7 +119,7 @@ def test_every_aot_kernel_is_in_the_extension():
     for name in jit.AOT_MODULES:
         __import__(name)
     aot = [k for k in jit._kernels if k.aot is not None]
-    assert len(aot) == 10
+    assert len(aot) == 13
     assert all(callable(getattr(mod, jit._symbol(k), None)) for k in aot)
     assert mod.source_hash() == jit.kernels_hash()
 
@@ -135,15 +142,16 @@ def test_compiled_and_numba_kernels_give_the_same_arrays(small_pcd, tmp_path):
         assert res["aot"][k].dtype == res["jit"][k].dtype, k
 
 
-def test_localize_input_does_not_import_numba(small_pcd, tmp_path):
+def test_localize_input_does_not_import_numba_or_scipy(small_pcd, tmp_path):
     _compiled_or_skip()
     wrapper = ("import runpy, sys\nsys.argv = ['surfcli'] + sys.argv[1:]\n"
                "try:\n    runpy.run_module('surfcli', run_name='__main__')\n"
-               "finally:\n    print('NUMBA', 'numba' in sys.modules, file=sys.stderr)\n")
+               "finally:\n    print('NUMBA', 'numba' in sys.modules, 'SCIPY', 'scipy' in "
+               "sys.modules, file=sys.stderr)\n")
     r = _run(["-c", wrapper, "localize", str(tmp_path / "run"), "--input", str(small_pcd),
               "--json"], None)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "NUMBA False" in r.stderr
+    assert "NUMBA False SCIPY False" in r.stderr  # neither is imported
     out = json.loads(r.stdout)
     assert out["n_clusters"] == 2  # the table and the half cylinder, which is the subject
     subject = [c for c in out["clusters"] if c["selected"]]

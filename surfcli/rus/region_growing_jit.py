@@ -728,11 +728,12 @@ def knn_rows_brute(p32, rows, k):
     cand = np.empty(n, np.int64)
     for r in range(len(rows)):
         q = rows[r]
-        x, y, z = float(p32[q, 0]), float(p32[q, 1]), float(p32[q, 2])
+        # np.float64(): numba's float() of a float32 stays float32
+        x, y, z = np.float64(p32[q, 0]), np.float64(p32[q, 1]), np.float64(p32[q, 2])
         for j in range(n):
-            dx = x - float(p32[j, 0])
-            dy = y - float(p32[j, 1])
-            dz = z - float(p32[j, 2])
+            dx = x - np.float64(p32[j, 0])
+            dy = y - np.float64(p32[j, 1])
+            dz = z - np.float64(p32[j, 2])
             s = 0.0 + dx * dx
             s = s + dy * dy
             d[j] = s + dz * dz

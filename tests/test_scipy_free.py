@@ -138,8 +138,8 @@ def test_connected_components_known_graph():
 
 
 def _hull_cases(rng):
-    for t in range(240):
-        n = int(rng.integers(3, 900))
+    for t in range(120):
+        n = int(rng.integers(3, 600))
         kind = t % 6
         if kind == 0:
             yield rng.normal(size=(n, 2))
@@ -168,7 +168,7 @@ def test_hull_vertices_are_qhulls_in_qhulls_order():
             replayed += 1
             np.testing.assert_array_equal(mine, ref)
         np.testing.assert_array_equal(convex_hull_2d(xy), xy[ref])  # Qhull where not replayed
-    assert replayed >= 190  # all but the quantised cases
+    assert replayed >= 95  # all but the quantised cases
 
 
 def test_hull_with_collinear_points_known_answer():

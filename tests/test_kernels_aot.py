@@ -119,7 +119,7 @@ def test_every_aot_kernel_is_in_the_extension():
     for name in jit.AOT_MODULES:
         __import__(name)
     aot = [k for k in jit._kernels if k.aot is not None]
-    assert len(aot) == 13
+    assert len(aot) == 14
     assert all(callable(getattr(mod, jit._symbol(k), None)) for k in aot)
     assert mod.source_hash() == jit.kernels_hash()
 

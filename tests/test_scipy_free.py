@@ -1,6 +1,6 @@
 """The scipy-free pieces of ``localize --input`` give scipy's answers: the nearest-neighbour
 spacing (cKDTree), the exact kNN of the rows the grid search leaves (cKDTree), connected
-components (scipy.sparse.csgraph) and the 2-d hull in Qhull's vertex order (ConvexHull)."""
+components (scipy.sparse.csgraph) and the 2-d hull (ConvexHull's vertices, counter-clockwise)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from scipy.sparse.csgraph import connected_components as scipy_components
 from scipy.spatial import ConvexHull, cKDTree
 
 from surfcli.geometry.knn_grid import knn_distances
-from surfcli.geometry.qhull2d import hull_vertices
+from surfcli.geometry.hull import convex_hull_xy
 from surfcli.runs.clouds import median_spacing
 from surfcli.rus import region_growing as rg
 from surfcli.rus.region_growing_jit import connected_components, knn_rows_brute
@@ -159,16 +159,17 @@ def _hull_cases(rng):
             yield rng.uniform(0, 1, (n, 2)) * [0.1, 0.05] + [-0.26, 0.52]
 
 
-def test_hull_vertices_are_qhulls_in_qhulls_order():
-    replayed = 0
+def test_hull_vertices_are_qhulls_counter_clockwise_from_the_lowest_point():
     for xy in _hull_cases(np.random.default_rng(11)):
+        v = convex_hull_xy(xy)
         ref = ConvexHull(xy).vertices
-        mine = hull_vertices(xy)
-        if mine is not None:
-            replayed += 1
-            np.testing.assert_array_equal(mine, ref)
-        np.testing.assert_array_equal(convex_hull_2d(xy), xy[ref])  # Qhull where not replayed
-    assert replayed >= 95  # all but the quantised cases
+        assert {tuple(p) for p in xy[v]} == {tuple(p) for p in xy[ref]}
+        h = xy[v]
+        area2 = np.sum(h[:, 0] * np.roll(h[:, 1], -1) - np.roll(h[:, 0], -1) * h[:, 1])
+        assert area2 > 0                                   # counter-clockwise
+        assert v[0] == np.lexsort((xy[:, 1], xy[:, 0]))[0]  # from the smallest (x, y)
+        np.testing.assert_array_equal(convex_hull_2d(xy), h)
+    assert len(convex_hull_xy(np.zeros((6, 2)))) < 3        # coincident points: no hull
 
 
 def test_hull_with_collinear_points_known_answer():
@@ -178,7 +179,7 @@ def test_hull_with_collinear_points_known_answer():
     assert {tuple(p) for p in h} == {(0.0, 0.0), (4.0, 0.0), (4.0, 3.0), (0.0, 3.0)}
     area2 = np.sum(h[:, 0] * np.roll(h[:, 1], -1) - np.roll(h[:, 0], -1) * h[:, 1])
     assert area2 == pytest.approx(24.0)  # twice the area, positive: counter-clockwise
-    np.testing.assert_array_equal(h, g[ConvexHull(g).vertices])
+    np.testing.assert_array_equal(h, [[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]])
     # a triangle with points on its edges and inside, in general position otherwise
     rng = np.random.default_rng(2)
     tri = np.array([[0.0, 0.0], [1.0, 0.1], [0.3, 0.9]])
@@ -186,14 +187,20 @@ def test_hull_with_collinear_points_known_answer():
     xy = np.vstack([w @ tri, tri])
     h = convex_hull_2d(xy)
     assert {tuple(p) for p in h} == {tuple(p) for p in tri}
-    np.testing.assert_array_equal(h, xy[ConvexHull(xy).vertices])
 
 
 def test_sweep_endpoints_are_the_same_as_with_qhull():
+    """The end points are the axis' crossings of the hull's edges: the same edges give the
+    same numbers, bit for bit, whichever vertex the hull's list starts at."""
+    from surfcli.rus.sweep_endpoints import line_hull_intersections, principal_axis_2d
+
     rng = np.random.default_rng(6)
     for _ in range(30):
         xy = rng.normal(size=(int(rng.integers(20, 600)), 2)) * [0.08, 0.02]
         ep = sweep_endpoints(xy)
-        np.testing.assert_array_equal(ep.hull, xy[ConvexHull(xy).vertices])
+        c, u, _ = principal_axis_2d(xy)
+        t0, t1 = line_hull_intersections(xy[ConvexHull(xy).vertices], c, u)
+        np.testing.assert_array_equal(ep.start, c + t0 * u)
+        np.testing.assert_array_equal(ep.end, c + t1 * u)
     with pytest.raises(ValueError, match="collinear"):
         sweep_endpoints(np.column_stack([np.arange(5.0), np.arange(5.0)]))

@@ -39,7 +39,7 @@ __all__ = ["AOT_MODULES", "HAVE_NUMBA", "Kernel", "bucket_order", "compiled_modu
 #: The modules whose kernels carry ``aot`` signatures (the ``localize`` path); their
 #: sources and this file make the hash the extension is checked against.
 AOT_MODULES = ("surfcli.geometry.jit", "surfcli.geometry.curvature_jit",
-               "surfcli.geometry.knn_grid", "surfcli.geometry.plane_jit", "surfcli.runs.lzf",
+               "surfcli.geometry.hull", "surfcli.geometry.knn_grid", "surfcli.geometry.plane_jit", "surfcli.runs.lzf",
                "surfcli.rus.region_growing_jit")
 
 _log = logging.getLogger(__name__)

@@ -50,33 +50,28 @@ class SweepEndpoints:
 
 
 def convex_hull_2d(xy: np.ndarray) -> np.ndarray:
-    """(k, 2) counter-clockwise convex hull of (n, 2) points, the vertices in Qhull's order
-    (``scipy.spatial.ConvexHull``): replayed without scipy by
-    :func:`surfcli.geometry.qhull2d.hull_vertices`, or by Qhull itself where points lie
-    within rounding of an edge's line (collinear points), which Qhull resolves by merging.
+    """(k, 2) counter-clockwise convex hull of (n, 2) points
+    (:func:`surfcli.geometry.hull.convex_hull_xy`: Qhull's vertices for points in general
+    position, starting at the smallest (x, y)).
 
     Raises
     ------
     ValueError
         Fewer than 3 points, or all points on a line.
     """
-    from surfcli.geometry.qhull2d import hull_vertices
+    from surfcli.geometry.hull import convex_hull_xy
 
     xy = np.asarray(xy, dtype=np.float64)
     if xy.ndim != 2 or xy.shape[1] != 2:
         raise ValueError(f"xy must be (n, 2), got {xy.shape}")
     if len(xy) < 3:
         raise ValueError(f"a 2D hull needs at least 3 points, got {len(xy)}")
-    vertices = hull_vertices(xy)
-    if vertices is not None:
-        return xy[vertices]
-    from scipy.spatial import ConvexHull, QhullError
-
-    try:
-        hull = ConvexHull(xy)
-    except QhullError:
-        raise ValueError("the flattened points are collinear: no 2D hull") from None
-    return xy[hull.vertices]  # Qhull gives 2D vertices counter-clockwise
+    if not np.isfinite(xy).all():
+        raise ValueError("xy must be finite")
+    v = convex_hull_xy(xy)
+    if len(v) < 3:
+        raise ValueError("the flattened points are collinear: no 2D hull")
+    return xy[v]
 
 
 def principal_axis_2d(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -219,12 +219,19 @@ def register_recording(run, points: np.ndarray, colors: np.ndarray, seed: int = 
     its views with the colour camera's estimated registration offset, and the
     ``Registration``; the colours unchanged when the run has fewer than two views or no
     offset improves their agreement (``Registration.applied`` False)."""
-    views = read_nbv_views(run)
+    return register_views(points, colors, read_nbv_views(run), _final_voxel(run), seed)
+
+
+def register_views(points: np.ndarray, colors: np.ndarray, views: list[View], voxel: float,
+                   seed: int = 0):
+    """``register_recording`` on ``views`` (the recordings as stored, at the poses the
+    cloud was fused with, voxel edge ``voxel``): the NBV loop's completeness check calls it
+    on its recordings in memory."""
     if len(views) < 2:
         return colors, Registration((0, 0), float("nan"), float("nan"), 0, len(views), False)
     reg, _ = estimate_offset(points, views, seed=seed)
     if reg.applied:
-        colors = recolour(points, colors, views, reg.offset_px, _final_voxel(run))
+        colors = recolour(points, colors, views, reg.offset_px, voxel)
     return colors, reg
 
 

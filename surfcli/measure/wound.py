@@ -74,6 +74,10 @@ class MeasureConfig:
     recording's views left unknown space thicker than this over the opening, part of it
     in reach of the arm's views; thinner, it is a pocket's mouth (a note). The NBV loop's
     own completeness threshold (``nbv.unknown_space.UnseenConfig``)."""
+    min_seen_bed: float = UnseenConfig.min_bed_seen
+    """Less of the bed inside the rim seen than this share (or of the rim recorded): the
+    scan is incomplete (``missing``). The NBV loop's own threshold
+    (``nbv.unknown_space.UnseenConfig.min_bed_seen``), so both say complete alike."""
     min_wound_points: int = 200
     """Fewer wound points than this: no wound (exit 1)."""
     colour: ColorDetectorConfig = field(default_factory=ColorDetectorConfig)
@@ -145,46 +149,97 @@ def _largest_patch(points: np.ndarray, radius: float) -> np.ndarray:
     return np.flatnonzero(lab == np.bincount(lab).argmax())
 
 
-def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
-                  wound: np.ndarray | None = None, rim: np.ndarray | None = None,
-                  body_axis: np.ndarray | None = None,
-                  unseen_audit: dict | None = None,
-                  config: MeasureConfig | None = None) -> WoundMeasurement:
-    """Measure the wound in a recorded cloud.
+@dataclass
+class WoundBed:
+    """The rim and the plan view of a recorded wound (``wound_bed``): what ``measure_wound``
+    measures on, and the bed's seen share."""
 
-    Parameters
-    ----------
-    points : (n, 3) float
-        The recording (metres), skin around the wound included.
-    colors : (n, 3) uint8, optional
-        Recorded colours: the rim's source when neither ``wound`` nor ``rim`` is given, and
-        the tissue classes.
-    wound : (n,) bool, optional
-        A per-point wound flag (a segmentation) as the rim's source.
-    rim : (k, 3) float, optional
-        A closed rim polyline (``rim.read_rim``) as the rim's source.
-    body_axis : (3,) float, optional
-        Head-to-toe direction: length is measured along it, width across it.
-    unseen_audit : dict, optional
-        The recording's unknown-space audit (``nbv.unknown_space.unseen_audit``: from its
-        views' rays, the unknown space beside the free space they crossed, ``unseen_depth_mm``
-        over the opening, and ``reachable_share``, the part of it that views the arm can
-        take would see): with it, surface bridged under the rim is told apart into walls a
-        view could still record and a pocket's mouth none can (``missing``).
+    points: np.ndarray
+    spacing: float
+    """Median point spacing of the cloud (m)."""
+    px: float
+    """Plan-view pixel (m)."""
+    classes: np.ndarray
+    source: str
+    flag: np.ndarray
+    frame: Any
+    keep: np.ndarray
+    """The cloud's points inside the plan view's box."""
+    uvh_k: np.ndarray
+    """Those points in the plan frame (u, v, height)."""
+    grid: Any
+    mask: np.ndarray
+    """Plan-view pixels inside the rim."""
+    rim_uv: np.ndarray
+    rim_uv_rough: np.ndarray
+    rim_uv_wide: np.ndarray
+    wound_points: np.ndarray
 
-    Raises
-    ------
-    NoAnswerError
-        No wound (too few wound points), no skin around it, or a rim that cannot be traced:
-        nothing trustworthy to measure.
-    """
+    @property
+    def seen_share(self) -> float:
+        """Share of the plan-view pixels inside the rim that hold a recorded point (the bed
+        seen along the skin normal)."""
+        return float((self.mask & self.grid.seen).sum() / self.mask.sum())
+
+    @property
+    def rim_seen_share(self) -> float:
+        """Share of the rim's samples on plan-view pixels that hold a recorded point."""
+        iu, iv, inside = self.grid.pixel_of(self.rim_uv)
+        return float(np.mean(inside & self.grid.seen[iu, iv]))
+
+    def missing(self, min_seen: float) -> list[str]:
+        """What the recording left unseen of the bed and the rim, when their seen shares
+        are below ``min_seen`` (``MeasureConfig.min_seen_bed``): ``measure``'s lines, and
+        the NBV loop's ``incomplete: ...``."""
+        out = []
+        seen_bed, rim_seen = self.seen_share, self.rim_seen_share
+        if seen_bed < min_seen:
+            out.append(f"{100 * (1 - seen_bed):.1f} % of the wound bed inside the rim was not "
+                       "seen (occluded, or an opening such as a tunnel's); depth and volume "
+                       "there are interpolated")
+        if rim_seen < min_seen:
+            out.append(f"{100 * (1 - rim_seen):.1f} % of the rim lies where nothing was "
+                       "recorded")
+        return out
+
+    def unseen_targets(self, step_m: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+        """Points (k, 3) and unit normals (k, 3), in the cloud's frame, on the plan-view
+        pixels inside the rim that hold no recorded point, one per ``step_m`` lattice cell:
+        each at the height of the nearest recorded top (the surface ``measure_wound``
+        interpolates the depth map on), its normal the plan frame's (out of the body, the
+        direction the plan view looks along)."""
+        from surfcli.measure.planview import fill_nearest
+
+        g = self.grid
+        un = self.mask & ~g.seen
+        if not un.any() or not g.seen.any():
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        top = fill_nearest(np.where(g.seen, g.top, np.nan), g.seen)
+        iu, iv = np.nonzero(un)
+        k = max(1, int(round(step_m / self.px)))
+        cell = (iu // k) * (g.shape[1] // k + 1) + iv // k
+        _, first = np.unique(cell, return_index=True)
+        iu, iv = iu[first], iv[first]
+        uv = np.column_stack((g.u0 + (iu + 0.5) * g.px, g.v0 + (iv + 0.5) * g.px))
+        xyz = self.frame.to_xyz(np.column_stack((uv, top[iu, iv])))
+        n = np.broadcast_to(np.asarray(self.frame.n, float), xyz.shape).copy()
+        return xyz, n
+
+
+def wound_bed(points: np.ndarray, colors: np.ndarray | None = None, *,
+              wound: np.ndarray | None = None, rim: np.ndarray | None = None,
+              body_axis: np.ndarray | None = None,
+              config: MeasureConfig | None = None) -> "WoundBed":
+    """Steps 1-3 of ``measure_wound``: the wound patch, its plan frame and plan view, and the
+    rim with the plan-view pixels it encloses (``WoundBed``; its ``seen_share`` is the
+    bed's seen share that ``measure`` calls the scan incomplete by, and that the NBV loop
+    stops by). Parameters and errors as ``measure_wound``'s."""
     from scipy import ndimage
     from scipy.spatial import cKDTree
 
     from surfcli.measure import rim as rimlib
-    from surfcli.measure.skin import QuadricSkin
-    from surfcli.measure.planview import PlanFrame, fill_nearest, plan_grid
-    from surfcli.measure.tissue import CLASS_NAMES, tissue_classes, thresholds_text
+    from surfcli.measure.planview import PlanFrame, plan_grid
+    from surfcli.measure.tissue import tissue_classes
     from surfcli.runs.clouds import median_spacing
 
     cfg = config or MeasureConfig()
@@ -251,34 +306,6 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     grid = plan_grid(uvh_k, mark, px, lo, hi, fill=1.5 * spacing, values=chroma)
     u, v = grid.centres()
 
-    is_skin = grid.cls == 0 if source != "polyline" else np.ones(grid.shape, bool)
-    rng = np.random.default_rng(cfg.seed)
-
-    def fit_skin(mask):
-        """The skin quadric on the ring inner..outer outside ``mask``: (model, sigma_h,
-        ring, n_ring, dist_out, n_fit, n_check)."""
-        dist_out = ndimage.distance_transform_edt(~mask) * px
-        ring = grid.seen & is_skin & (dist_out >= inner) & (dist_out <= outer)
-        n_ring = int(ring.sum())
-        if n_ring < 50:
-            raise NoAnswerError(f"rim not found: only {n_ring} periwound pixels seen "
-                                f"{cfg.ring_inner_mm:g}-{cfg.ring_outer_mm:g} mm outside the "
-                                "rim, too few for the skin model")
-        ring_uv = grid.uv_of(ring)
-        ring_h = grid.top[ring]
-        order = np.random.default_rng(cfg.seed).permutation(n_ring)[:cfg.skin_points]
-        n_fit = max(20, (2 * len(order)) // 3)
-        fit_i, chk_i = order[:n_fit], order[n_fit:]
-        if len(chk_i) < 20:
-            chk_i = order
-        model = QuadricSkin.fit(ring_uv[fit_i], ring_h[fit_i])
-        # held-out residual, robust as the fit is: the skin's own outliers (a fold, a wall
-        # pixel in the ring) beyond 3 RMS are not the model's noise
-        res = model.height(ring_uv[chk_i]) - ring_h[chk_i]
-        rms0 = float(np.sqrt(np.mean(res ** 2)))
-        sig = float(np.sqrt(np.mean(res[np.abs(res) <= 3 * rms0] ** 2))) if rms0 > 0 else 0.0
-        return model, sig, ring, n_ring, dist_out, len(fit_i), len(chk_i)
-
     # 3. the rim
     if rim is None:
         wmask = grid.seen & (grid.cls > 0)
@@ -337,6 +364,90 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     if np.any(mask[[0, -1], :]) or np.any(mask[:, [0, -1]]):
         raise NoAnswerError("rim not found: the wound region reaches the edge of the "
                             "recording's plan view (the rim was not recorded all round)")
+    return WoundBed(points=points, spacing=spacing, px=px, classes=classes, source=source,
+                    flag=flag, frame=frame, keep=keep, uvh_k=uvh_k, grid=grid, mask=mask,
+                    rim_uv=rim_uv, rim_uv_rough=rim_uv_rough, rim_uv_wide=rim_uv_wide,
+                    wound_points=wpts)
+
+
+def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
+                  wound: np.ndarray | None = None, rim: np.ndarray | None = None,
+                  body_axis: np.ndarray | None = None,
+                  unseen_audit: dict | None = None,
+                  config: MeasureConfig | None = None) -> WoundMeasurement:
+    """Measure the wound in a recorded cloud.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        The recording (metres), skin around the wound included.
+    colors : (n, 3) uint8, optional
+        Recorded colours: the rim's source when neither ``wound`` nor ``rim`` is given, and
+        the tissue classes.
+    wound : (n,) bool, optional
+        A per-point wound flag (a segmentation) as the rim's source.
+    rim : (k, 3) float, optional
+        A closed rim polyline (``rim.read_rim``) as the rim's source.
+    body_axis : (3,) float, optional
+        Head-to-toe direction: length is measured along it, width across it.
+    unseen_audit : dict, optional
+        The recording's unknown-space audit (``nbv.unknown_space.unseen_audit``: from its
+        views' rays, the unknown space beside the free space they crossed, ``unseen_depth_mm``
+        over the opening, and ``reachable_share``, the part of it that views the arm can
+        take would see): with it, surface bridged under the rim is told apart into walls a
+        view could still record and a pocket's mouth none can (``missing``).
+
+    Raises
+    ------
+    NoAnswerError
+        No wound (too few wound points), no skin around it, or a rim that cannot be traced:
+        nothing trustworthy to measure.
+    """
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    from surfcli.measure import rim as rimlib
+    from surfcli.measure.skin import QuadricSkin
+    from surfcli.measure.planview import fill_nearest
+    from surfcli.measure.tissue import CLASS_NAMES, thresholds_text
+
+    cfg = config or MeasureConfig()
+    b = wound_bed(points, colors, wound=wound, rim=rim, body_axis=body_axis, config=cfg)
+    points, spacing, px, classes, source, flag = (b.points, b.spacing, b.px, b.classes,
+                                                  b.source, b.flag)
+    frame, keep, uvh_k, grid, mask, wpts = b.frame, b.keep, b.uvh_k, b.grid, b.mask, \
+        b.wound_points
+    rim_uv, rim_uv_rough, rim_uv_wide = b.rim_uv, b.rim_uv_rough, b.rim_uv_wide
+    inner, outer = cfg.ring_inner_mm / 1000, cfg.ring_outer_mm / 1000
+
+    is_skin = grid.cls == 0 if source != "polyline" else np.ones(grid.shape, bool)
+    rng = np.random.default_rng(cfg.seed)
+
+    def fit_skin(mask):
+        """The skin quadric on the ring inner..outer outside ``mask``: (model, sigma_h,
+        ring, n_ring, dist_out, n_fit, n_check)."""
+        dist_out = ndimage.distance_transform_edt(~mask) * px
+        ring = grid.seen & is_skin & (dist_out >= inner) & (dist_out <= outer)
+        n_ring = int(ring.sum())
+        if n_ring < 50:
+            raise NoAnswerError(f"rim not found: only {n_ring} periwound pixels seen "
+                                f"{cfg.ring_inner_mm:g}-{cfg.ring_outer_mm:g} mm outside the "
+                                "rim, too few for the skin model")
+        ring_uv = grid.uv_of(ring)
+        ring_h = grid.top[ring]
+        order = np.random.default_rng(cfg.seed).permutation(n_ring)[:cfg.skin_points]
+        n_fit = max(20, (2 * len(order)) // 3)
+        fit_i, chk_i = order[:n_fit], order[n_fit:]
+        if len(chk_i) < 20:
+            chk_i = order
+        model = QuadricSkin.fit(ring_uv[fit_i], ring_h[fit_i])
+        # held-out residual, robust as the fit is: the skin's own outliers (a fold, a wall
+        # pixel in the ring) beyond 3 RMS are not the model's noise
+        res = model.height(ring_uv[chk_i]) - ring_h[chk_i]
+        rms0 = float(np.sqrt(np.mean(res ** 2)))
+        sig = float(np.sqrt(np.mean(res[np.abs(res) <= 3 * rms0] ** 2))) if rms0 > 0 else 0.0
+        return model, sig, ring, n_ring, dist_out, len(fit_i), len(chk_i)
+
 
     # 4. the skin model
     model, sigma_h, ring, n_ring, dist_out, n_fit, n_chk = fit_skin(mask)
@@ -353,7 +464,7 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     top = fill_nearest(np.where(known, grid.top, np.nan), known) if known.any() else grid.top
     D = S - top
     D_in = np.where(mask, D, np.nan)
-    seen_bed = float((mask & known).sum() / mask.sum())
+    seen_bed = b.seen_share
     A_px = px * px
     A_plan = float(mask.sum()) * A_px
     volume = float(np.nansum(D_in)) * A_px
@@ -384,9 +495,8 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     wide_area = rimlib.polygon_area(rim_uv_wide)
     length, width, axis_used = _length_width(rim_xyz, vt, body_axis)
 
-    # rim seen: share of rim samples on seen pixels
+    rim_seen = b.rim_seen_share
     iu, iv, inside = grid.pixel_of(rim_uv)
-    rim_seen = float(np.mean(inside & known[iu, iv]))
     # where the rim runs along unrecorded pixels (an occluded wall taken into the wound),
     # it could lie anywhere from there in to the nearest recorded wound pixel: that
     # distance is its position's uncertainty there (the strip it sweeps, ``rim_strip``)
@@ -508,14 +618,7 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     tissue["classified_share"] = (tot / float(weights[sel].sum())) if sel.any() else 0.0
     tissue["thresholds"] = thresholds_text(cfg.colour)
 
-    missing, notes = [], []
-    if seen_bed < 0.98:
-        missing.append(f"{100 * unseen:.1f} % of the wound bed inside the rim was not seen "
-                       "(occluded, or an opening such as a tunnel's); depth and volume there "
-                       "are interpolated")
-    if rim_seen < 0.98:
-        missing.append(f"{100 * (1 - rim_seen):.1f} % of the rim lies where nothing was "
-                       "recorded")
+    missing, notes = b.missing(cfg.min_seen_bed), []
     audit = unseen_audit or {}
     deep_unseen = (unseen_audit is not None and bed_area > 0 and bed_gap > 0.02 * bed_area
                    and float(audit.get("unseen_depth_mm") or 0.0) > cfg.max_unseen_depth_mm

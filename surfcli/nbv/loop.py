@@ -211,6 +211,10 @@ class NbvResult:
     """``complete``, or ``incomplete: <what stayed unseen>`` (``NbvConfig.unseen``)."""
     unseen: dict | None = None
     """``unknown_space.unseen_audit``'s figures at the end of the run."""
+    bed: dict | None = None
+    """The wound bed's and rim's seen shares on the fused model at the end of the run, as
+    ``surfcli measure`` computes them (``bed_check``), the views planned at the unseen bed
+    and why the last such plan found none (``UnseenConfig.min_bed_seen``)."""
 
     @property
     def views(self) -> int:
@@ -223,23 +227,9 @@ class NbvResult:
 
     def final_cloud(self, voxel_m: float = 0.001, crop_to_voi: bool = False):
         """All recordings at their aligned poses, voxel-fused (§5.6: 1 mm)."""
-        from surfcli.registration.composite import fuse_points
-        from surfcli.runs.clouds import Cloud
-
-        P, C = [], []
-        for c, T in zip(self.cycles, self.base_T_cam):
-            if c.empty:   # not aligned: its few points would sit at the reported pose
-                continue
-            pts, col = c.frame.points_cam()
-            pts = pts @ T[:3, :3].T + T[:3, 3]
-            if crop_to_voi and self.voi is not None:
-                m = self.voi.contains(pts)
-                pts, col = pts[m], col[m]
-            P.append(pts)
-            C.append(col)
-        if not P or sum(len(p) for p in P) == 0:
-            return Cloud(np.zeros((0, 3)))
-        return fuse_points(np.concatenate(P), np.concatenate(C), voxel_m)
+        return fuse_recordings([(c.frame, T, c.empty) for c, T in
+                                zip(self.cycles, self.base_T_cam)], voxel_m,
+                               self.voi if crop_to_voi else None)
 
     def summary(self) -> dict[str, Any]:
         return {"views": self.views, "stop_reason": self.stop_reason,
@@ -250,7 +240,7 @@ class NbvResult:
                 "seconds": round(self.seconds, 3),
                 "voi": None if self.voi is None else self.voi.to_dict(),
                 "refinement": self.refinement,
-                "completeness": self.completeness, "unseen": self.unseen,
+                "completeness": self.completeness, "unseen": self.unseen, "bed": self.bed,
                 "cycles": [{"index": c.index, "classes": c.classes, "dplanes": len(c.dplanes),
                             "hypotheses": len(c.hypotheses), "why_next": c.why,
                             "retired": c.retired, "empty": c.empty,
@@ -258,6 +248,62 @@ class NbvResult:
                             "rejected_views": c.rejected_views,
                             "seconds": {k: round(v, 3) for k, v in c.seconds.items()}}
                            for c in self.cycles]}
+
+
+def fuse_recordings(recordings, voxel_m: float = 0.001, crop=None):
+    """``(frame, base_T_cam, empty)`` recordings voxel-fused at their poses (the final
+    cloud); empty ones are left out (not aligned: their few points would sit at the
+    reported pose); ``crop``: only the points inside this ``OrientedBox``."""
+    from surfcli.registration.composite import fuse_points
+    from surfcli.runs.clouds import Cloud
+
+    P, C = [], []
+    for frame, T, empty in recordings:
+        if empty:
+            continue
+        pts, col = frame.points_cam()
+        pts = pts @ T[:3, :3].T + T[:3, 3]
+        if crop is not None:
+            m = crop.contains(pts)
+            pts, col = pts[m], col[m]
+        P.append(pts)
+        C.append(col)
+    if not P or sum(len(p) for p in P) == 0:
+        return Cloud(np.zeros((0, 3)))
+    return fuse_points(np.concatenate(P), np.concatenate(C), voxel_m)
+
+
+def bed_check(recordings, voxel_m: float, depth_scale: float, min_seen: float):
+    """The wound bed's and rim's seen shares on the fused model, as ``surfcli measure``
+    computes them on the run's ``nbv/final.ply`` (its defaults, no ``--input``): the
+    recordings ``(frame, base_T_cam, empty)`` fused as the final cloud, its colours
+    re-registered from the views as the run stores them (``colour_reg.register_views`` on
+    ``frames.stored_frame``: depth quantised to ``depth_scale``, colour through JPEG), the
+    rim by colour (``measure.wound.wound_bed``, ``MeasureConfig()``). Returns (figures,
+    ``WoundBed`` or None when no rim is found; then ``missing`` says so)."""
+    from surfcli.measure.colour_reg import View, register_views
+    from surfcli.measure.wound import MeasureConfig, wound_bed
+    from surfcli.runs.frames import stored_frame
+
+    mc = MeasureConfig()
+    cloud = fuse_recordings(recordings, voxel_m)
+    out = {"threshold": min_seen, "seen_share": None, "rim_seen_share": None}
+    if len(cloud.points) == 0:
+        return {**out, "missing": ["nothing was recorded"]}, None
+    views = []
+    for frame, T, _ in recordings:
+        f = stored_frame(frame, depth_scale)
+        views.append(View(f.depth_m, f.color, f.K, np.asarray(T, float)))
+    colors, reg = register_views(cloud.points, cloud.colors, views, voxel_m, mc.seed)
+    out["colour_offset_px"] = list(reg.offset_px)
+    try:
+        bed = wound_bed(cloud.points, colors, config=mc)
+    except NoAnswerError as exc:
+        return {**out, "missing": [f"the wound could not be measured on the fused model "
+                                   f"({exc.message})"]}, None
+    return {**out, "seen_share": round(bed.seen_share, 4),
+            "rim_seen_share": round(bed.rim_seen_share, 4),
+            "missing": bed.missing(min_seen)}, bed
 
 
 class _Recording:
@@ -283,7 +329,8 @@ def _survey_poses(rig, config: NbvConfig) -> np.ndarray:
 
 def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             on_cycle: Callable[[Cycle], None] | None = None,
-            on_step: Callable[[str], None] | None = None) -> NbvResult:
+            on_step: Callable[[str], None] | None = None,
+            depth_scale: float | None = None) -> NbvResult:
     """Run the NBV loop on ``rig`` (a ``surfcli.rig.protocols.Rig`` with a ``SimArm``, or
     the hardware arm of ``surfcli.nbv.rigs.build_nbv_hardware``).
 
@@ -296,6 +343,9 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
     on_cycle : called with each finished ``Cycle`` (the command writes it at once, so a
         later failure keeps it).
     on_step : progress messages.
+    depth_scale : metres per depth unit the recordings are stored with (the completeness
+        check measures the bed as ``measure`` does on the stored run; default the sensor's,
+        else ``frames.DEFAULT_DEPTH_SCALE``).
     """
     cfg = config or NbvConfig()
     t_start = time.perf_counter()
@@ -330,14 +380,54 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             return gain_plan(prev, hyps_)
         return plan_next_view(hyps_, prev, reach, inputs_, cam, cfg.planner, cfg.score)
 
+    if depth_scale is None:
+        from surfcli.runs.frames import DEFAULT_DEPTH_SCALE
+
+        depth_scale = float(getattr(sensor, "depth_scale", None) or DEFAULT_DEPTH_SCALE)
     res = NbvResult([], [], None, None, np.zeros((0, 4, 4)), "", config=cfg.to_dict())
     recs: list[_Recording] = []
     positions: list[np.ndarray] = []
+    bed_plans: list[str] = []          # why each view aimed at the unseen bed was taken
 
-    def finish(stop: str, failure: str | None = None, kind: str | None = None) -> NbvResult:
+    def check_bed() -> tuple[dict, Any]:
+        t_b = time.perf_counter()
+        info, bed = bed_check([(r.frame, r.pose, r.empty) for r in recs], cfg.final_voxel_m,
+                              depth_scale, cfg.unseen.min_bed_seen)
+        info["seconds"] = round(time.perf_counter() - t_b, 3)
+        return info, bed
+
+    def bed_gate() -> tuple[PlanResult | None, tuple | None]:
+        """At a stop with views left: the bed's seen share on the fused model as it would
+        be written (the end-of-run refinement applied); below ``min_bed_seen``, a view
+        aimed at the unseen bed. Returns (plan, None) to go on (the poses as before the
+        refinement), or (None, (refinement, figures)) to stop with them."""
+        if not (cfg.unseen.enabled and cfg.unseen.bed_views) or res.voi is None:
+            return None, None
+        saved = [r.pose.copy() for r in recs]
+        refinement = (refine_in_voi(recs, res.voi, cfg)
+                      if cfg.refine_in_voi and len(recs) >= 2 else None)
+        info, bed = check_bed()
+        if bed is not None and info["missing"]:
+            pl = _plan_bed(bed, np.stack(positions), reach, guard, kn, cam, d_rec, cfg,
+                           recs[-1].pose[:3, 3])
+            if pl.base_T_cam is not None:
+                for r, T in zip(recs, saved):
+                    r.pose = T
+                bed_plans.append(pl.why)
+                say(f"bed seen {100 * info['seen_share']:.1f} % (< "
+                    f"{100 * cfg.unseen.min_bed_seen:g} %), rim {100 * info['rim_seen_share']:.1f}"
+                    f" %: {pl.why}")
+                return pl, None
+            info["plan"] = pl.why
+        return None, (refinement, info)
+
+    def finish(stop: str, failure: str | None = None, kind: str | None = None,
+               pre: tuple | None = None) -> NbvResult:
         res.stop_reason = stop
         res.failure, res.failure_kind = failure, kind
-        if cfg.refine_in_voi and len(recs) >= 2 and res.voi is not None:
+        if pre is not None:            # refined and measured by the bed gate
+            res.refinement = pre[0]
+        elif cfg.refine_in_voi and len(recs) >= 2 and res.voi is not None:
             res.refinement = refine_in_voi(recs, res.voi, cfg)
         seen = [(r.frame, r.pose) for r in recs if not r.empty]
         if failure is None and cfg.unseen.enabled and res.voi is not None and seen:
@@ -361,6 +451,19 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
                     res.stop_reason = res.completeness
             else:
                 res.completeness = "complete"
+            # the bed's seen share as measure computes it on the final cloud
+            info = pre[1] if pre is not None and pre[1] is not None else check_bed()[0]
+            info["views_planned"] = len(bed_plans)
+            info["plans"] = list(bed_plans)
+            info["loop_stop"] = stop
+            res.bed = info
+            if info["missing"]:
+                why = info.get("plan") or ("no view left (max views)" if stop == "max views"
+                                           else f"the loop stopped: {stop}")
+                text = "incomplete: " + "; ".join(info["missing"])
+                res.completeness = (text if res.completeness == "complete"
+                                    else text + "; " + res.completeness[len("incomplete: "):])
+                res.stop_reason = f"{text} ({why})"
         res.base_T_cam = np.stack([r.pose for r in recs]) if recs else np.zeros((0, 4, 4))
         res.seconds = time.perf_counter() - t_start
         return res
@@ -639,15 +742,19 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             f"{len(dplanes)} DPlanes ({len(retired_planes)} retired), {len(hyps)} hypotheses")
         if plan is None:
             return finish("max views")
-        if plan.base_T_cam is None and gp is not None:
-            # below the gain threshold: as complete as the candidate views can make it (the
-            # end-of-run audit may still say what stayed unseen); no candidate at all: none
-            # reachable
-            return finish("complete" if plan.stop == "complete"
-                          else "no reachable hypothesis")
         if plan.base_T_cam is None:
-            stop = "complete" if not hyps else "unreachable"
-            return finish(stop if stop == "complete" else "no reachable hypothesis")
+            if gp is not None:
+                # below the gain threshold: as complete as the candidate views can make it
+                # (the end-of-run checks may still say what stayed unseen); no candidate at
+                # all: none reachable
+                stop = "complete" if plan.stop == "complete" else "no reachable hypothesis"
+            else:
+                stop = "complete" if not hyps else "no reachable hypothesis"
+            # the bed as measure sees it: views aimed at what it did not see, or the stop
+            bed_plan, pre = bed_gate()
+            if bed_plan is None:
+                return finish(stop, pre=pre)
+            plan = bed_plan
         next_T, why = plan.base_T_cam, plan.why
     return finish("max views")
 
@@ -737,6 +844,53 @@ def _plan_unknown(recs, voi, base_T_scene, positions, reach, known, cam, d_rec: 
     return PlanResult(T[j].copy(), -1, False, f"unknown space: reaches {int(gain[j])} of "
                       f"{len(cells)} unknown cells at the frontier ({len(clusters)} clusters, "
                       f"{len(T)} reachable views)", 0, 0, {"unknown": vm.counts()})
+
+
+def _plan_bed(bed, positions: np.ndarray, reach, guard: ViewGuard, known, cam: Camera,
+              d_rec: float, cfg: NbvConfig, prev_position: np.ndarray) -> PlanResult:
+    """A view aimed at the wound bed that the fused model's plan view did not see
+    (``WoundBed.unseen_targets``: one target per 1 mm cell of the unseen pixels inside the
+    rim, on the surface measure interpolates there, normal along the skin's). The targets
+    are clustered as Alg. 3 clusters frontier points (k-means over position and view
+    direction, noc = 1 + n/200); about each cluster's point, views at d_rec on the
+    unknown-space candidates' directions (``unknown_space.candidate_views``: polar 0-60 deg
+    x 12 azimuths) about the skin normal, aimed at it (the view along the normal is the
+    one that missed them, so an oblique one past the occluding wall or rim is what can see
+    them); the view guard, Eq. 1 with the targets as the deficient points (occluded by the
+    known scene when ``known``), and §5.6's planner (reach, sphere slice, proximity to
+    earlier recordings), taking only a view that sees at least one target.
+    ``stop = "incomplete"`` when none does."""
+    from dataclasses import replace
+
+    from surfcli.nbv.unknown_space import candidate_views
+
+    pts, nrm = bed.unseen_targets(1e-3)
+    if not len(pts):
+        return PlanResult(None, -1, False, "no unseen bed inside the rim to aim at", 0, 0,
+                          {}, stop="incomplete")
+    clusters, _ = frontier_hypotheses(pts, nrm, d_rec,
+                                      replace(cfg.frontier, min_frontier_points=1))
+    centres = np.array([h.base_T_cam[:3, 3] + d_rec * h.base_T_cam[:3, 2] for h in clusters])
+    T, idx = candidate_views(centres, np.asarray(bed.frame.n, float), d_rec, cfg.unknown)
+    hyps = [Hypothesis(T[i], "unseen bed", clusters[j].size, centres[j].copy())
+            for i, j in enumerate(idx)]
+    n_cand = len(hyps)
+    hyps = _guarded(hyps, guard)
+    inputs = _score_inputs(prev_position, pts, nrm, [], 1.0, known)
+    _score(hyps, cam, cfg, inputs)
+    pcfg = PlannerConfig(**{**asdict(cfg.planner), "min_visible": 1})
+    plan = plan_next_view(hyps, positions, reach, inputs, cam, pcfg, cfg.score)
+    what = (f"{len(pts)} unseen bed targets of 1 mm in {len(centres)} clusters, "
+            f"{n_cand} candidate views, {len(hyps)} past the view guard")
+    if plan.base_T_cam is None:
+        plan.stop = "incomplete"
+        plan.why = f"no reachable view clear of earlier recordings sees the unseen bed ({what})"
+        return plan
+    # N_v of the view taken (a sphere-slice stand-in's is not kept)
+    plan.counts["predicted_gain"] = (None if plan.via_sphere
+                                     else int(hyps[plan.chosen].n_visible))
+    plan.why = f"unseen bed ({what}): " + plan.why
+    return plan
 
 
 def _near_any(P: np.ndarray, prev: np.ndarray, radius: float) -> np.ndarray:

@@ -246,6 +246,16 @@ class UnseenConfig:
     thicker than this: a volume in cm^3 alone would grow with the wound's size. Measured
     (UR5e + phoxi-m, 3 mm cells, docs/nbv.md "Completeness"): the venous ulcer after its one
     view 0.24-1.2 cm^3, the undercut wound after its one view ~11 cm^3."""
+    min_bed_seen: float = 0.98
+    """A run is reported incomplete when less than this share of the wound bed inside the
+    rim was seen, computed on the fused model as ``surfcli measure`` computes it
+    (``measure.wound.WoundBed.seen_share``), and the rim's share recorded likewise
+    (``rim_seen_share``); ``measure`` calls the scan incomplete by the same threshold
+    (``MeasureConfig.min_seen_bed``)."""
+    bed_views: bool = True
+    """When the bed's (or rim's) seen share is below ``min_bed_seen`` where the loop would
+    stop, plan views aimed at the unseen bed (``loop._plan_bed``) within ``max_views``;
+    False: only report it."""
 
 
 def unseen_audit(frames_and_poses, voi: OrientedBox, config: UnknownSpaceConfig, cam,

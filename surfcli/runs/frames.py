@@ -193,6 +193,16 @@ def frame_bytes(frame: Frame, depth_scale: float = DEFAULT_DEPTH_SCALE,
     return out.getvalue()
 
 
+def stored_frame(frame: Frame, depth_scale: float = DEFAULT_DEPTH_SCALE,
+                 color_codec: str = "jpeg") -> Frame:
+    """``frame`` as ``write_frame`` with these settings and ``read_frame`` give it back
+    (depth quantised, colour through the codec), without a file."""
+    data = frame_bytes(frame, depth_scale, color_codec)
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    return _frame_from(Path("<in memory>"), arrays)
+
+
 def read_frame(path: str | Path) -> Frame:
     """Read and check a frame NPZ.
 

@@ -143,7 +143,8 @@ def run(run, config: Config) -> StageResult:
             rec.input(f"{scene_dir}/scene.json")
         rec.input(rig_file)
         if hw_rig is None:
-            result = run_nbv(rig, cfg, on_cycle=write_cycle, on_step=console.info)
+            result = run_nbv(rig, cfg, on_cycle=write_cycle, on_step=console.info,
+                             depth_scale=depth_scale)
         else:
             from surfcli.rig.hardware.session import hardware_session
 
@@ -151,7 +152,7 @@ def run(run, config: Config) -> StageResult:
                 # nbv keeps its own recording and writes its rig record at the end
                 with hardware_session(hw_rig, run, rec, "nbv", write_rig=False):
                     result = run_nbv(rig, cfg, sensor=sensor_model, on_cycle=write_cycle,
-                                     on_step=console.info)
+                                     on_step=console.info, depth_scale=depth_scale)
             except BaseException as exc:
                 files.append(rec_rig.finish(f"{type(exc).__name__}: {exc}"))
                 console.warn(f"nbv stopped after {len(rec_rig.entries)} frames; kept in "

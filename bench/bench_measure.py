@@ -91,7 +91,7 @@ def record_all(out: Path = OUT) -> None:
 COMPARE_REPEAT = {"nbv_seed": 7}
 COMPARE_SMALL = {"params": {"wound_size": 0.08}, "tag": "-small"}
 SHRUNK_PAIRS = [
-    # the smaller pressure ulcer recorded again with NBV seed 7 (4 views; seed 0 took 3)
+    # the smaller pressure ulcer recorded again with NBV seed 7 (4 views)
     ("wound-pressure", 0, {**COMPARE_SMALL, "nbv_seed": 7}),
     ("wound-pressure", 1, COMPARE_SMALL),
     ("wound-pressure", 2, COMPARE_SMALL),

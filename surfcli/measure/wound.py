@@ -7,6 +7,8 @@ Steps (docs/measure.md gives each definition and its clinical convention):
 2. frame: the best-fit plane of the skin 5-15 mm around it, normal out of the body
    (``PlanFrame``); plan view along the normal (``plan_grid``);
 3. rim: the wound region's boundary in the plan view (``rim.py``), lifted onto the skin model;
+   (steps 1-3 are ``wound_bed``; its ``WoundBed.seen_share`` of the bed inside the rim is
+   what ``measure`` and the NBV loop both call a scan complete by, ``missing`` their lines);
 4. skin model: the intact skin over the wound, a quadric surface (``skin.py``) fitted to the
    plan-view heights of the periwound ring ``ring_inner_mm``..``ring_outer_mm`` outside the
    rim;
@@ -404,7 +406,6 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
         nothing trustworthy to measure.
     """
     from scipy import ndimage
-    from scipy.spatial import cKDTree
 
     from surfcli.measure import rim as rimlib
     from surfcli.measure.skin import QuadricSkin

@@ -79,9 +79,11 @@ class NbvConfig:
     """Occlusion-aware visibility, candidate-view rejection, empty views
     (``surfcli/nbv/occlusion.py``)."""
     unseen: UnseenConfig = field(default_factory=UnseenConfig)
-    """The end-of-run check of what stayed unseen (``unknown_space.unseen_audit``): a run
-    that leaves more than ``max_volume_cm3`` of the volume unseen is not reported complete
-    (``NbvResult.completeness``)."""
+    """The end-of-run checks of what stayed unseen: the unknown-space audit
+    (``unknown_space.unseen_audit``: unseen space thicker than ``max_unseen_depth_mm`` over
+    the volume's opening) and the wound bed's seen share as ``measure`` computes it
+    (``bed_check``: below ``min_bed_seen``, views aimed at the unseen bed while views are
+    left, ``bed_views``); either makes the run not complete (``NbvResult.completeness``)."""
     unknown: UnknownSpaceConfig = field(default_factory=UnknownSpaceConfig)
     """Candidate views from unknown space when Filko's hypotheses give none
     (``surfcli/nbv/unknown_space.py``)."""

@@ -168,12 +168,13 @@ def _exact_rows(tag: str, ex: dict, k: int, reachable: int, tried: int) -> list[
 def _loop_rows(kind: str, robot: str, sensor: str, target_views: str, baselines: bool):
     from surfcli.nbv.evaluation import (NbvEvalConfig, evaluate_nbv, reachable_visible,
                                         wound_samples)
+    from surfcli.measure.bedcheck import bed_check
     from surfcli.nbv.loop import NbvConfig, run_nbv
 
     sc, rig = _setup(kind, robot, sensor)
     cfg = NbvConfig(robot=robot, sensor=sensor, max_views=6)  # 6: shows a miss of <= 5
     t, c = time.perf_counter(), time.process_time()
-    res = run_nbv(rig, cfg)
+    res = run_nbv(rig, cfg, bed_check=bed_check)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     tag = f"{kind} {robot}+{sensor}"
     rows = [{"name": f"nbv {tag} views", "value": res.views, "unit": "views",
@@ -357,6 +358,7 @@ def _study_case(kind: str, seed: int, robot: str, sensor: str, max_views: int = 
     number of views NBV used, the fewest candidate views the oracle needs for the coverage
     NBV reached, accuracy, and the lowest planned camera (scene frame z)."""
     from surfcli.nbv.evaluation import evaluate_nbv, max_coverage_exact, min_views_exact
+    from surfcli.measure.bedcheck import bed_check
     from surfcli.nbv.loop import NbvConfig, run_nbv
     from surfcli.nbv.rigs import wound_rig_file
     from surfcli.rig.capture import CaptureConfig
@@ -373,7 +375,7 @@ def _study_case(kind: str, seed: int, robot: str, sensor: str, max_views: int = 
     if settings:   # --set '{"occlusion": {"enabled": false}}': NbvConfig fields, nested
         cfg = config_from_dict(NbvConfig, _merged(cfg.to_dict(), settings))
     t = time.perf_counter()
-    res = run_nbv(rig, cfg)
+    res = run_nbv(rig, cfg, bed_check=bed_check)
     wall = time.perf_counter() - t
     S = np.linalg.inv(rig.base_T_scene)
     planned = np.array([(S @ c.base_T_cam_planned)[2, 3] for c in res.cycles]) \
@@ -434,6 +436,7 @@ def _ceiling_case(kind: str, seed: int, robot: str, sensor: str, ks=range(2, 7),
     wound samples (what some candidate view sees); ratios to the unconstrained optimum."""
     from surfcli.nbv.cover import greedy_cover, joint_cover
     from surfcli.nbv.evaluation import max_coverage_exact, views_see
+    from surfcli.measure.bedcheck import bed_check
     from surfcli.nbv.loop import NbvConfig, run_nbv
     from surfcli.nbv.rigs import wound_rig_file
     from surfcli.rig.capture import CaptureConfig
@@ -446,7 +449,7 @@ def _ceiling_case(kind: str, seed: int, robot: str, sensor: str, ks=range(2, 7),
     rig, _ = build_sim(CaptureConfig(sensor=sensor, robot=robot, seed=seed), scene=sc,
                        rig_file=rf)
     cfg = NbvConfig(robot=robot, sensor=sensor, max_views=1, seed=seed)
-    res = run_nbv(rig, cfg)
+    res = run_nbv(rig, cfg, bed_check=bed_check)
     out = {"kind": kind, "seed": seed, "rig": f"{robot}+{sensor}"}
     if res.failure or not res.cycles:
         out["failure"] = res.failure or "no first view"

@@ -22,6 +22,7 @@ def main() -> int:
     from surfcli.fields import config_from_dict
     from surfcli.nbv import classification as cl
     from surfcli.nbv.evaluation import NbvEvalConfig, evaluate_nbv
+    from surfcli.measure.bedcheck import bed_check
     from surfcli.nbv.loop import NbvConfig, run_nbv
     from surfcli.nbv.planner import arm_reach
     from surfcli.nbv.rigs import wound_rig_file
@@ -38,7 +39,7 @@ def main() -> int:
         cfg = config_from_dict(NbvConfig, _merged(NbvConfig(max_views=8, seed=seed).to_dict(),
                                                   over))
         t = time.perf_counter()
-        res = run_nbv(rig, cfg)
+        res = run_nbv(rig, cfg, bed_check=bed_check)
         wall = time.perf_counter() - t
         arm = rig.robot
         reach = arm_reach(arm.model, rig.tool_T_cam, arm.collider, rig.base_T_scene, arm.sensor)

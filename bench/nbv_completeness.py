@@ -17,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> int:
+    from surfcli.measure.bedcheck import bed_check
     from surfcli.nbv.loop import NbvConfig, run_nbv
     from surfcli.nbv.rigs import wound_rig_file
     from surfcli.rig.capture import CaptureConfig
@@ -29,7 +30,7 @@ def main() -> int:
         rig, _ = build_sim(CaptureConfig(sensor="phoxi-m", robot="ur5e", seed=seed), scene=sc,
                            rig_file=wound_rig_file("ur5e", "phoxi-m", tempfile.mkdtemp()))
         t = time.perf_counter()
-        res = run_nbv(rig, NbvConfig(seed=seed))
+        res = run_nbv(rig, NbvConfig(seed=seed), bed_check=bed_check)
         print(json.dumps({"kind": kind, "seed": seed, "views": res.views,
                           "stop": res.stop_reason, "completeness": res.completeness,
                           "unseen": res.unseen, "s": round(time.perf_counter() - t)}),

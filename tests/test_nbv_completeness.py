@@ -109,6 +109,7 @@ def test_nbv_plans_a_view_at_the_unseen_bed(cli, scenes, tmp_path):
 
 
 def test_bed_views_off_reports_the_unseen_bed(scenes):
+    from surfcli.measure.bedcheck import bed_check
     from surfcli.nbv.loop import NbvConfig, run_nbv
     from surfcli.nbv.rigs import wound_rig_file
     from surfcli.rig.capture import CaptureConfig
@@ -121,7 +122,7 @@ def test_bed_views_off_reports_the_unseen_bed(scenes):
                                                    scenes["small"].parent / "rig"))
     cfg = NbvConfig(max_views=4)
     cfg.unseen.bed_views = False
-    res = run_nbv(rig, cfg, depth_scale=scale)
+    res = run_nbv(rig, cfg, depth_scale=scale, bed_check=bed_check)
     assert res.views == 3 and res.bed["views_planned"] == 0
     assert res.bed["seen_share"] < 0.98
     assert res.completeness.startswith("incomplete: ")

@@ -275,39 +275,6 @@ def fuse_recordings(recordings, voxel_m: float = 0.001, crop=None):
     return fuse_points(np.concatenate(P), np.concatenate(C), voxel_m)
 
 
-def bed_check(recordings, voxel_m: float, depth_scale: float, min_seen: float):
-    """The wound bed's and rim's seen shares on the fused model, as ``surfcli measure``
-    computes them on the run's ``nbv/final.ply`` (its defaults, no ``--input``): the
-    recordings ``(frame, base_T_cam, empty)`` fused as the final cloud, its colours
-    re-registered from the views as the run stores them (``colour_reg.register_views`` on
-    ``frames.stored_frame``: depth quantised to ``depth_scale``, colour through JPEG), the
-    rim by colour (``measure.wound.wound_bed``, ``MeasureConfig()``). Returns (figures,
-    ``WoundBed`` or None when no rim is found; then ``missing`` says so)."""
-    from surfcli.measure.colour_reg import View, register_views
-    from surfcli.measure.wound import MeasureConfig, wound_bed
-    from surfcli.runs.frames import stored_frame
-
-    mc = MeasureConfig()
-    cloud = fuse_recordings(recordings, voxel_m)
-    out = {"threshold": min_seen, "seen_share": None, "rim_seen_share": None}
-    if len(cloud.points) == 0:
-        return {**out, "missing": ["nothing was recorded"]}, None
-    views = []
-    for frame, T, _ in recordings:
-        f = stored_frame(frame, depth_scale)
-        views.append(View(f.depth_m, f.color, f.K, np.asarray(T, float)))
-    colors, reg = register_views(cloud.points, cloud.colors, views, voxel_m, mc.seed)
-    out["colour_offset_px"] = list(reg.offset_px)
-    try:
-        bed = wound_bed(cloud.points, colors, config=mc)
-    except NoAnswerError as exc:
-        return {**out, "missing": [f"the wound could not be measured on the fused model "
-                                   f"({exc.message})"]}, None
-    return {**out, "seen_share": round(bed.seen_share, 4),
-            "rim_seen_share": round(bed.rim_seen_share, 4),
-            "missing": bed.missing(min_seen)}, bed
-
-
 class _Recording:
     """A frame with its per-pixel points, kept for re-alignment."""
 
@@ -332,7 +299,8 @@ def _survey_poses(rig, config: NbvConfig) -> np.ndarray:
 def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             on_cycle: Callable[[Cycle], None] | None = None,
             on_step: Callable[[str], None] | None = None,
-            depth_scale: float | None = None) -> NbvResult:
+            depth_scale: float | None = None,
+            bed_check: Callable[..., tuple[dict, Any]] | None = None) -> NbvResult:
     """Run the NBV loop on ``rig`` (a ``surfcli.rig.protocols.Rig`` with a ``SimArm``, or
     the hardware arm of ``surfcli.nbv.rigs.build_nbv_hardware``).
 
@@ -348,6 +316,11 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
     depth_scale : metres per depth unit the recordings are stored with (the completeness
         check measures the bed as ``measure`` does on the stored run; default the sensor's,
         else ``frames.DEFAULT_DEPTH_SCALE``).
+    bed_check : the wound bed's seen share on the fused recordings,
+        ``bed_check(recordings, voxel_m, depth_scale, min_seen) -> (figures, bed)``
+        (``surfcli.measure.bedcheck.bed_check``, which the ``nbv`` command passes; measure
+        sits above this package, so it is handed in). None: no bed check (``bed`` None in
+        the result; the unknown-space audit alone decides completeness).
     """
     cfg = config or NbvConfig()
     t_start = time.perf_counter()
@@ -403,7 +376,8 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         be written (the end-of-run refinement applied); below ``min_bed_seen``, a view
         aimed at the unseen bed. Returns (plan, None) to go on (the poses as before the
         refinement), or (None, (refinement, figures)) to stop with them."""
-        if not (cfg.unseen.enabled and cfg.unseen.bed_views) or res.voi is None:
+        if not (cfg.unseen.enabled and cfg.unseen.bed_views) or res.voi is None or \
+                bed_check is None:
             return None, None
         saved = [r.pose.copy() for r in recs]
         refinement = (refine_in_voi(recs, res.voi, cfg)
@@ -454,18 +428,22 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
             else:
                 res.completeness = "complete"
             # the bed's seen share as measure computes it on the final cloud
-            info = pre[1] if pre is not None and pre[1] is not None else check_bed()[0]
-            info["views_planned"] = len(bed_plans)
-            info["plans"] = list(bed_plans)
-            info["loop_stop"] = stop
-            res.bed = info
-            if info["missing"]:
-                why = info.get("plan") or ("no view left (max views)" if stop == "max views"
-                                           else f"the loop stopped: {stop}")
-                text = "incomplete: " + "; ".join(info["missing"])
-                res.completeness = (text if res.completeness == "complete"
-                                    else text + "; " + res.completeness[len("incomplete: "):])
-                res.stop_reason = f"{text} ({why})"
+            info = (pre[1] if pre is not None and pre[1] is not None else
+                    check_bed()[0] if bed_check is not None else None)
+            if info is not None:
+                info["views_planned"] = len(bed_plans)
+                info["plans"] = list(bed_plans)
+                info["loop_stop"] = stop
+                res.bed = info
+                if info["missing"]:
+                    why = info.get("plan") or ("no view left (max views)"
+                                               if stop == "max views"
+                                               else f"the loop stopped: {stop}")
+                    text = "incomplete: " + "; ".join(info["missing"])
+                    rest = res.completeness[len("incomplete: "):]
+                    res.completeness = (text if res.completeness == "complete"
+                                        else f"{text}; {rest}")
+                    res.stop_reason = f"{text} ({why})"
         res.base_T_cam = np.stack([r.pose for r in recs]) if recs else np.zeros((0, 4, 4))
         res.seconds = time.perf_counter() - t_start
         return res

@@ -53,6 +53,7 @@ def run(run, config: Config) -> StageResult:
     from surfcli import console
     from surfcli.errors import InputError
     from surfcli.nbv.loop import run_nbv
+    from surfcli.measure.bedcheck import bed_check
     from surfcli.nbv.rigs import WOUND_BASE_XYZ, RecordingRig, wound_rig_file
     from surfcli.report.nbv_figure import draw_cycle_figure
     from surfcli.rig.capture import CaptureConfig
@@ -144,7 +145,7 @@ def run(run, config: Config) -> StageResult:
         rec.input(rig_file)
         if hw_rig is None:
             result = run_nbv(rig, cfg, on_cycle=write_cycle, on_step=console.info,
-                             depth_scale=depth_scale)
+                             depth_scale=depth_scale, bed_check=bed_check)
         else:
             from surfcli.rig.hardware.session import hardware_session
 
@@ -152,7 +153,8 @@ def run(run, config: Config) -> StageResult:
                 # nbv keeps its own recording and writes its rig record at the end
                 with hardware_session(hw_rig, run, rec, "nbv", write_rig=False):
                     result = run_nbv(rig, cfg, sensor=sensor_model, on_cycle=write_cycle,
-                                     on_step=console.info, depth_scale=depth_scale)
+                                     on_step=console.info, depth_scale=depth_scale,
+                                     bed_check=bed_check)
             except BaseException as exc:
                 files.append(rec_rig.finish(f"{type(exc).__name__}: {exc}"))
                 console.warn(f"nbv stopped after {len(rec_rig.entries)} frames; kept in "

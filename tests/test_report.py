@@ -711,6 +711,20 @@ def test_wound_incomplete_scan_says_what_is_missing(tmp_path):
     sec = _text(_section(make_report(tmp_path / "w").html, "clinician-wound"))
     assert "Scan incomplete: the view limit (2 views) was reached before the wound was fully " \
            "seen (4 boundary points and 1 unseen surface patch still open)" in sec
+    # ... unless the loop had stopped by its criterion and the views after it, aimed at the
+    # unseen bed, completed it (nbv's completeness and the bed check say so)
+    s["completeness"] = "complete"
+    s["bed"] = {"seen_share": 0.985, "threshold": 0.98, "missing": [], "views_planned": 1,
+                "loop_stop": "max views"}
+    write_json(tmp_path / "w" / "nbv" / "summary.json", "nbv-summary", 1,
+               {k: v for k, v in s.items() if k != "schema"})
+    sec = _text(_section(make_report(tmp_path / "w").html, "clinician-wound"))
+    assert "Scan complete" in sec and "view limit" not in sec
+    s["bed"]["views_planned"] = 0   # the limit cut the loop short: still incomplete
+    write_json(tmp_path / "w" / "nbv" / "summary.json", "nbv-summary", 1,
+               {k: v for k, v in s.items() if k != "schema"})
+    sec = _text(_section(make_report(tmp_path / "w").html, "clinician-wound"))
+    assert "Scan incomplete: the view limit (2 views)" in sec
 
 
 def test_wound_scan_with_low_ground_truth_coverage_is_incomplete(tmp_path):

@@ -11,7 +11,9 @@ Decisions where no paper speaks (the papers record and plan; they do not decide 
 clinician):
 
 - **Scan complete** needs all of: the NBV loop ended by its own criterion (``stop_reason``
-  ``complete``: no boundary left that a reachable view could see, Filko §5.6), no failure,
+  ``complete``: no boundary left that a reachable view could see, Filko §5.6; or ``max views``
+  reached by the views aimed at the unseen bed after that criterion had stopped it, with
+  ``completeness`` ``complete``), no failure,
   ``measure.json`` (when present) saying ``complete``, and, when the run holds an ``eval`` of
   the phantom's wound (simulation), at least ``WOUND_COVERAGE_MIN`` of the wound's true
   surface recorded within τ. The last check is there because NBV's own criterion says
@@ -437,6 +439,12 @@ def _nbv_missing(summary: dict[str, Any]) -> list[str]:
     still = (" (" + " and ".join(open_parts) + " still open)") if open_parts else ""
     if stop == "complete" or summary.get("failure"):
         return out  # complete by NBV's criterion, or the failure says it all
+    bed = summary.get("bed") if isinstance(summary.get("bed"), dict) else {}
+    if stop == "max views" and summary.get("completeness") == "complete" and \
+            isinstance(bed.get("views_planned"), int) and bed["views_planned"] > 0:
+        # the loop's own criterion had stopped it, and the last views, aimed at the bed
+        # measure's rule found unseen, left its checks satisfied
+        return out
     if stop == "max views":
         out.append(f"the view limit ({summary.get('views')} views) was reached before the "
                    f"wound was fully seen{still}")

@@ -130,7 +130,7 @@ def _baseline(res, rig, cfg, kind: str, n: int, seed: int = 0):
             frame = f
             empty = False
         cycles.append(_C())
-    out = NbvResult(cycles, [], 0, res.voi, np.zeros((0, 4, 4)), kind)
+    out = NbvResult(cycles, [], 0, res.voi, np.zeros((0, 4, 4)), kind, config=cfg.to_dict())
     if len(recs) >= 2:
         _align(recs, cfg, out)
     out.base_T_cam = np.stack([r.pose for r in recs])

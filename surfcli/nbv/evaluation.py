@@ -202,9 +202,12 @@ def evaluate_nbv(res, scene, base_T_scene: np.ndarray, reach_check, sensor, dist
 
     cfg = config or NbvEvalConfig()
     S = np.linalg.inv(base_T_scene)
+    from surfcli.nbv.loop import _filter_sensor, recording_points
+
     raw = []
+    fs = _filter_sensor(getattr(res, "config", {}) or {})
     for c, T in zip(res.cycles, res.base_T_cam):
-        p, _ = c.frame.points_cam()
+        p, _ = recording_points(c.frame, fs)   # the points the final cloud fuses
         p = p @ T[:3, :3].T + T[:3, 3]
         raw.append(p[res.voi.contains(p)])
     raw = np.concatenate(raw) @ S[:3, :3].T + S[:3, 3]

@@ -106,6 +106,14 @@ class NbvConfig:
     more)."""
     final_voxel_m: float = 0.001
     """Voxel of the final cloud (§5.6: 1 mm)."""
+    mixed_pixel_filter: bool = True
+    """Drop each recording's pixels at depth discontinuities before the final fusion
+    (``registration.depth_edges.sensor_jump_mask``: a step to a neighbour larger than any
+    surface within the sensor's largest measurable incidence gives, plus 4 sigmas of
+    noise; both pixels of the step). The mixed pixels there float in the gap, on no
+    surface: on the undercut wound's overhanging rims they were a fifth of the mean error
+    and half of the > 0.5 mm points (docs/nbv.md, "Where the error comes from"). The
+    loop's own steps (classification, alignment) see the recordings unfiltered."""
     voi_margin_m: float = 0.02
     """Points this far outside the volume are kept for neighbour counts (so the box faces
     are not sparse) and to absorb alignment corrections."""
@@ -227,10 +235,11 @@ class NbvResult:
         from surfcli.runs.clouds import Cloud
 
         P, C = [], []
+        sensor = _filter_sensor(self.config)
         for c, T in zip(self.cycles, self.base_T_cam):
             if c.empty:   # not aligned: its few points would sit at the reported pose
                 continue
-            pts, col = c.frame.points_cam()
+            pts, col = recording_points(c.frame, sensor)
             pts = pts @ T[:3, :3].T + T[:3, 3]
             if crop_to_voi and self.voi is not None:
                 m = self.voi.contains(pts)
@@ -258,6 +267,32 @@ class NbvResult:
                             "rejected_views": c.rejected_views,
                             "seconds": {k: round(v, 3) for k, v in c.seconds.items()}}
                            for c in self.cycles]}
+
+
+def _filter_sensor(config: dict):
+    """The sensor model whose figures bound the mixed-pixel filter of the final fusion
+    (``NbvConfig.mixed_pixel_filter``), or None when the filter is off."""
+    if not config.get("mixed_pixel_filter", True) or not config.get("sensor"):
+        return None
+    from surfcli.rig.sim.sensors import get_sensor
+
+    return get_sensor(config["sensor"])
+
+
+def recording_points(frame, sensor=None) -> tuple[np.ndarray, np.ndarray]:
+    """A recording's valid pixels as (n, 3) camera-frame points and (n, 3) colours; with a
+    sensor model, without the pixels at depth discontinuities
+    (``registration.depth_edges.sensor_jump_mask``)."""
+    if sensor is None:
+        return frame.points_cam()
+    from surfcli.registration.depth_edges import sensor_jump_mask
+
+    drop = sensor_jump_mask(frame.depth_m, float(frame.K[0, 0]), sensor)
+    v, u = np.nonzero(frame.valid() & ~drop)
+    z = frame.depth_m[v, u].astype(np.float64)
+    fx, fy, cx, cy = frame.K[0, 0], frame.K[1, 1], frame.K[0, 2], frame.K[1, 2]
+    pts = np.column_stack(((u - cx) * z / fx, (v - cy) * z / fy, z))
+    return pts, frame.color[v, u]
 
 
 class _Recording:

@@ -275,15 +275,17 @@ class TriangulationSensor:
 
     # -- the published API ----------------------------------------------------------------------
 
-    def expected_depth_rms(self, z_m: float) -> float:
-        """Modelled depth RMS (metres) at depth ``z_m`` on a surface at normal incidence of
+    def expected_depth_rms(self, z_m):
+        """Modelled depth RMS (metres) at depth ``z_m`` (a float, or an array: one RMS per
+        depth) on a surface at normal incidence of
         albedo ``albedo_ref``: disparity noise and quantisation mapped through
         ``sigma_z = z^2 sigma_d / (f B)``, combined with the calibration error."""
         fB = self.f_px * self.baseline_m
         step = float(self.params["disparity_step_px"])
         sd2 = self.disparity_sigma_px ** 2 + step ** 2 / 12.0
-        return float(math.sqrt((z_m ** 2 / fB) ** 2 * sd2
-                               + float(self.params["calibration_error_m"]) ** 2))
+        z = np.asarray(z_m, dtype=np.float64)
+        out = np.sqrt((z ** 2 / fB) ** 2 * sd2 + float(self.params["calibration_error_m"]) ** 2)
+        return float(out) if out.ndim == 0 else out
 
     def describe(self) -> dict[str, Any]:
         """All parameters with their sources, plus the derived intrinsics and ranges."""

@@ -118,3 +118,34 @@ def test_bad_input_is_refused():
         jump_edge_mask(np.zeros(5), F_PX, THETA)
     with pytest.raises(ValueError):
         jump_edge_mask(np.zeros((5, 5)), F_PX, THETA, k_sigma=-1)
+
+
+def test_the_nbv_final_cloud_fuses_the_planes_without_the_mixed_pixels():
+    from surfcli.nbv.loop import NbvResult
+    from surfcli.runs.frame import Frame
+
+    D = _step()
+    rows = np.arange(2, 38, 4)
+    D[rows, 29] = 0.625                     # halfway across the 50 mm step
+    K = np.array([[F_PX, 0, 29.5], [0, F_PX, 19.5], [0, 0, 1.0]])
+    fr = Frame(D.astype(np.float32), np.zeros(D.shape + (3,), np.uint8), K, np.eye(4))
+
+    class Cycle:
+        frame, empty = fr, False
+
+    def fused(on):
+        res = NbvResult([Cycle()], [], 0, None, np.eye(4)[None], "",
+                        config={"sensor": "phoxi-m", "mixed_pixel_filter": on})
+        return res.final_cloud(0.001).points
+
+    def in_gap(P):
+        return int(((P[:, 2] > 0.601) & (P[:, 2] < 0.649)).sum())
+
+    on, off = fused(True), fused(False)
+    assert in_gap(off) > 0 and in_gap(on) == 0
+    # both planes keep every voxel they had
+    def voxels_at(P, z):
+        return len(np.unique(np.floor(P[np.abs(P[:, 2] - z) < 1e-4] / 0.001), axis=0))
+
+    for z in (0.60, 0.65):
+        assert voxels_at(on, z) == voxels_at(off, z) > 0

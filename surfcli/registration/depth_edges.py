@@ -14,11 +14,13 @@ measures two neighbours differ by at most
     ``z (cos(theta_max) / cos(theta_max + delta) - 1) + k sqrt(2) sigma_z(z)``
 
 (``sigma_z``: the sensor's depth noise at ``z``; ``k`` sigmas of the difference of two
-noisy pixels). A larger step is a discontinuity; both pixels of such a pair are dropped,
-the near one and the far one, because either may be the mixed one and a true pixel next to
-the gap is as likely to carry part of the other side's light. What is lost is a band one
-pixel wide on each side of every discontinuity; surfaces measured at up to ``theta_max``
-keep every pixel.
+noisy pixels). A larger step is a discontinuity, and either pixel of the pair may be the
+mixed one. Which one is told by continuation: a true pixel by the gap continues the surface
+on its own side (the linear extrapolation of the two pixels behind it along some image
+direction meets its depth within the noise), a mixed pixel continues neither side. Pixels
+at a discontinuity that continue no surface are dropped; surfaces measured at up to
+``theta_max`` keep every pixel, and so do the true pixels on both sides of a gap whose
+neighbours behind them are measured.
 """
 
 from __future__ import annotations

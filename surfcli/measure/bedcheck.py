@@ -8,21 +8,23 @@ import numpy as np
 from surfcli.errors import NoAnswerError
 
 
-def bed_check(recordings, voxel_m: float, depth_scale: float, min_seen: float):
+def bed_check(recordings, voxel_m: float, depth_scale: float, min_seen: float,
+              sensor=None):
     """The wound bed's and rim's seen shares on the fused model, as ``surfcli measure``
     computes them on the run's ``nbv/final.ply`` (its defaults, no ``--input``): the
     recordings ``(frame, base_T_cam, empty)`` fused as the final cloud, its colours
     re-registered from the views as the run stores them (``colour_reg.register_views`` on
     ``frames.stored_frame``: depth quantised to ``depth_scale``, colour through JPEG), the
     rim by colour (``measure.wound.wound_bed``, ``MeasureConfig()``). Returns (figures,
-    ``WoundBed`` or None when no rim is found; then ``missing`` says so)."""
+    ``WoundBed`` or None when no rim is found; then ``missing`` says so). ``sensor``: the
+    model that bounds the final cloud's mixed-pixel filter (``nbv.loop.recording_points``)."""
     from surfcli.measure.colour_reg import View, register_views
     from surfcli.measure.wound import MeasureConfig, wound_bed
     from surfcli.nbv.loop import fuse_recordings
     from surfcli.runs.frames import stored_frame
 
     mc = MeasureConfig()
-    cloud = fuse_recordings(recordings, voxel_m)
+    cloud = fuse_recordings(recordings, voxel_m, sensor=sensor)
     out = {"threshold": min_seen, "seen_share": None, "rim_seen_share": None}
     if len(cloud.points) == 0:
         return {**out, "missing": ["nothing was recorded"]}, None

@@ -108,6 +108,14 @@ class NbvConfig:
     more)."""
     final_voxel_m: float = 0.001
     """Voxel of the final cloud (§5.6: 1 mm)."""
+    mixed_pixel_filter: bool = True
+    """Drop each recording's pixels at depth discontinuities before the final fusion
+    (``registration.depth_edges.sensor_jump_mask``: a step to a neighbour larger than any
+    surface within the sensor's largest measurable incidence gives, plus 4 sigmas of
+    noise; both pixels of the step). The mixed pixels there float in the gap, on no
+    surface: on the undercut wound's overhanging rims they were a fifth of the mean error
+    and half of the > 0.5 mm points (docs/nbv.md, "Where the error comes from"). The
+    loop's own steps (classification, alignment) see the recordings unfiltered."""
     voi_margin_m: float = 0.02
     """Points this far outside the volume are kept for neighbour counts (so the box faces
     are not sparse) and to absorb alignment corrections."""
@@ -231,7 +239,7 @@ class NbvResult:
         """All recordings at their aligned poses, voxel-fused (§5.6: 1 mm)."""
         return fuse_recordings([(c.frame, T, c.empty) for c, T in
                                 zip(self.cycles, self.base_T_cam)], voxel_m,
-                               self.voi if crop_to_voi else None)
+                               self.voi if crop_to_voi else None, _filter_sensor(self.config))
 
     def summary(self) -> dict[str, Any]:
         return {"views": self.views, "stop_reason": self.stop_reason,
@@ -252,10 +260,12 @@ class NbvResult:
                            for c in self.cycles]}
 
 
-def fuse_recordings(recordings, voxel_m: float = 0.001, crop=None):
+def fuse_recordings(recordings, voxel_m: float = 0.001, crop=None, sensor=None):
     """``(frame, base_T_cam, empty)`` recordings voxel-fused at their poses (the final
     cloud); empty ones are left out (not aligned: their few points would sit at the
-    reported pose); ``crop``: only the points inside this ``OrientedBox``."""
+    reported pose); ``crop``: only the points inside this ``OrientedBox``; ``sensor``: the
+    model that bounds the mixed-pixel filter (:func:`recording_points`), None: every valid
+    pixel."""
     from surfcli.registration.composite import fuse_points
     from surfcli.runs.clouds import Cloud
 
@@ -263,7 +273,7 @@ def fuse_recordings(recordings, voxel_m: float = 0.001, crop=None):
     for frame, T, empty in recordings:
         if empty:
             continue
-        pts, col = frame.points_cam()
+        pts, col = recording_points(frame, sensor)
         pts = pts @ T[:3, :3].T + T[:3, 3]
         if crop is not None:
             m = crop.contains(pts)
@@ -273,6 +283,31 @@ def fuse_recordings(recordings, voxel_m: float = 0.001, crop=None):
     if not P or sum(len(p) for p in P) == 0:
         return Cloud(np.zeros((0, 3)))
     return fuse_points(np.concatenate(P), np.concatenate(C), voxel_m)
+
+def _filter_sensor(config: dict):
+    """The sensor model whose figures bound the mixed-pixel filter of the final fusion
+    (``NbvConfig.mixed_pixel_filter``), or None when the filter is off."""
+    if not config.get("mixed_pixel_filter", True) or not config.get("sensor"):
+        return None
+    from surfcli.rig.sim.sensors import get_sensor
+
+    return get_sensor(config["sensor"])
+
+
+def recording_points(frame, sensor=None) -> tuple[np.ndarray, np.ndarray]:
+    """A recording's valid pixels as (n, 3) camera-frame points and (n, 3) colours; with a
+    sensor model, without the pixels at depth discontinuities
+    (``registration.depth_edges.sensor_jump_mask``)."""
+    if sensor is None:
+        return frame.points_cam()
+    from surfcli.registration.depth_edges import sensor_jump_mask
+
+    drop = sensor_jump_mask(frame.depth_m, float(frame.K[0, 0]), sensor)
+    v, u = np.nonzero(frame.valid() & ~drop)
+    z = frame.depth_m[v, u].astype(np.float64)
+    fx, fy, cx, cy = frame.K[0, 0], frame.K[1, 1], frame.K[0, 2], frame.K[1, 2]
+    pts = np.column_stack(((u - cx) * z / fx, (v - cy) * z / fy, z))
+    return pts, frame.color[v, u]
 
 
 class _Recording:
@@ -317,7 +352,7 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         check measures the bed as ``measure`` does on the stored run; default the sensor's,
         else ``frames.DEFAULT_DEPTH_SCALE``).
     bed_check : the wound bed's seen share on the fused recordings,
-        ``bed_check(recordings, voxel_m, depth_scale, min_seen) -> (figures, bed)``
+        ``bed_check(recordings, voxel_m, depth_scale, min_seen, sensor=) -> (figures, bed)``
         (``surfcli.measure.bedcheck.bed_check``, which the ``nbv`` command passes; measure
         sits above this package, so it is handed in). None: no bed check (``bed`` None in
         the result; the unknown-space audit alone decides completeness).
@@ -367,7 +402,8 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
     def check_bed() -> tuple[dict, Any]:
         t_b = time.perf_counter()
         info, bed = bed_check([(r.frame, r.pose, r.empty) for r in recs], cfg.final_voxel_m,
-                              depth_scale, cfg.unseen.min_bed_seen)
+                              depth_scale, cfg.unseen.min_bed_seen,
+                              sensor=_filter_sensor(res.config))
         info["seconds"] = round(time.perf_counter() - t_b, 3)
         return info, bed
 

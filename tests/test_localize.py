@@ -645,11 +645,11 @@ def test_command_input_file_and_its_errors(localize_cli, tmp_path, rng):
     assert r.code == 1 and "minimum size" in r.err and "Traceback" not in r.err
     r = localize_cli("localize", tmp_path / "r6", "--input", f, "--alpha", "3")
     assert r.code == 2 and "alpha" in r.err
-    r = localize_cli("localize", tmp_path / "r7", "--input", f, "--endpoint-veil", "90")
+    r = localize_cli("localize", tmp_path / "r7", "--input", f, "--endpoint-veil-deg", "90")
     assert r.code == 2 and "endpoint_veil_deg" in r.err and not (tmp_path / "r7").exists()
     # a base-frame file has no single viewpoint: the veil rule does not apply, said so
     r = localize_cli("localize", tmp_path / "r8", "--input", f, "--input-frame", "base",
-                     "--endpoint-veil", "84.3", "--json")
+                     "--endpoint-veil-deg", "84.3", "--json")
     assert r.code == 0 and "endpoint_veil_points" not in json.loads(r.out)
     assert "endpoint veil rule not applied" in r.err
 

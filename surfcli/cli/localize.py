@@ -23,7 +23,7 @@ from surfcli.stages.localize import Config
 @field_option(L, "min_cluster_size", "--min-cluster-size", type=int)
 @field_option(L, "alpha", "--alpha", type=float)
 @field_option(L, "curvature_term", "--curvature-term", type=click.Choice(["sum", "mean"]))
-@field_option(L, "endpoint_veil_deg", "--endpoint-veil", type=float, metavar="DEG")
+@field_option(L, "endpoint_veil_deg", "--endpoint-veil-deg", type=float, metavar="DEG")
 @click.option("--keep-support", is_flag=True,
               help="Let Eq. 1 choose among all clusters, the supporting plane included "
                    "(the paper's rule alone).")

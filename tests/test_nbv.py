@@ -354,6 +354,38 @@ def test_nbv_scanner_returns_nothing_goes_on(nbv_cli, pressure, tmp_path,
     assert any(o["path"].endswith("final.ply") for o in man["commands"][-1]["outputs"])
 
 
+def test_nbv_a_view_after_an_empty_one_is_classified(nbv_cli, pressure, tmp_path,
+                                                     monkeypatch):
+    """One empty view (the second recording) and real ones after it: the views after it
+    are classified with every recording's position (the recording index counts the empty
+    one), and the run ends with a stop reason."""
+    import surfcli.rig.registry as registry
+
+    real = registry.build_sim
+
+    def build(*a, **kw):
+        rig, scale = real(*a, **kw)
+        cap = rig.capture
+        n = {"calls": 0}
+
+        def capture(*ca, **ck):
+            f = cap(*ca, **ck)
+            n["calls"] += 1
+            if n["calls"] == 3:  # survey, view 0, then view 1 returns nothing
+                f.depth_m[:] = 0
+            return f
+        rig.capture = capture
+        return rig, scale
+
+    monkeypatch.setattr(registry, "build_sim", build)
+    run = tmp_path / "run"
+    r = nbv_cli("nbv", run, "--scene", pressure, "--max-views", "4")
+    assert r.code == 0, r
+    cyc = json.loads((run / "nbv" / "summary.json").read_text())["cycles"]
+    assert [c["empty"] for c in cyc[:2]] == [False, True]
+    assert len(cyc) >= 3 and not any(c["empty"] for c in cyc[2:])
+
+
 def test_nbv_corrupt_rig_file_and_scene_exit_2(nbv_cli, venous, tmp_path):
     bad = tmp_path / "rig.json"
     bad.write_text('{"schema": "surfcli/rigfile@1", "body": {"robot": ')

@@ -683,8 +683,9 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         fr = np.flatnonzero(state.frontier & ~retired)
         fr, f_weight = subsample_frontier(fr, cfg.max_frontier_points, cfg.seed + k)
         # normals (PCA of the 24 nearest points) toward the recording that saw each point
-        nrm = estimate_normals(state.points, state.points[fr],
-                               all_T[:, :3, 3][state.recording[fr]])
+        # (the recording index counts empty views too: every recording's position)
+        rec_pos = np.stack([r.pose[:3, 3] for r in recs])
+        nrm = estimate_normals(state.points, state.points[fr], rec_pos[state.recording[fr]])
         if cfg.retire_frontier_deg > 0 and len(fr):
             vis_r = visible(all_T, state.points[fr], nrm, cam, cfg.retire_frontier_deg)
             if kn is not None:   # seen means a free line of sight too

@@ -386,6 +386,42 @@ def test_nbv_a_view_after_an_empty_one_is_classified(nbv_cli, pressure, tmp_path
     assert len(cyc) >= 3 and not any(c["empty"] for c in cyc[2:])
 
 
+def test_nbv_a_blocked_path_to_the_first_view_takes_another_first_pose(
+        nbv_cli, venous, tmp_path, monkeypatch):
+    """The joint-space path to the first view is blocked (a self-collision on the way): the
+    loop takes another pose of the first view's sphere slice, clear of the blocked one,
+    instead of ending the job with exit 1."""
+    import surfcli.rig.registry as registry
+    from surfcli.errors import UnreachableError
+
+    real = registry.build_sim
+    moves = []
+
+    def build(*a, **kw):
+        rig, scale = real(*a, **kw)
+        move = rig.move_camera
+
+        def move_camera(T, *ma, **mk):
+            moves.append(np.asarray(T, float).copy())
+            if len(moves) == 2:   # survey, then the first view
+                raise UnreachableError("ur5e: the joint-space path to pose is blocked: "
+                                       "self_collision at 34% of the move")
+            return move(T, *ma, **mk)
+        rig.move_camera = move_camera
+        return rig, scale
+
+    monkeypatch.setattr(registry, "build_sim", build)
+    run = tmp_path / "run"
+    r = nbv_cli("nbv", run, "--scene", venous, "--max-views", "2")
+    assert r.code == 0, r
+    cyc = json.loads((run / "nbv" / "summary.json").read_text())["cycles"]
+    assert len(cyc) >= 1 and not cyc[0]["empty"]
+    assert "the path to a pose this close was blocked" in cyc[0]["why_next"]
+    assert cyc[0]["why_next"].endswith("(after a blocked path)")
+    # the first view was taken at least the planner's proximity away from the blocked pose
+    assert np.linalg.norm(moves[2][:3, 3] - moves[1][:3, 3]) >= 0.08 - 1e-9
+
+
 def test_nbv_corrupt_rig_file_and_scene_exit_2(nbv_cli, venous, tmp_path):
     bad = tmp_path / "rig.json"
     bad.write_text('{"schema": "surfcli/rigfile@1", "body": {"robot": ')

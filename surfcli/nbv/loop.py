@@ -310,6 +310,23 @@ def recording_points(frame, sensor=None) -> tuple[np.ndarray, np.ndarray]:
     return pts, frame.color[v, u]
 
 
+def _clear_of(reach, blocked: np.ndarray, radius: float):
+    """``reach`` with the poses within ``radius`` of a ``blocked`` position (a pose whose
+    joint-space path was blocked) unreachable, so the planner takes them as it takes
+    unreachable hypotheses: their sphere slice instead."""
+    from surfcli.nbv.planner import Reach
+
+    def check(T):
+        T = np.asarray(T, float).reshape(-1, 4, 4)
+        ok, why = reach.check(T)
+        near = (np.linalg.norm(T[:, None, :3, 3] - blocked[None], axis=2) < radius).any(1)
+        why = np.asarray(why, object).copy()
+        why[near] = "the path to a pose this close was blocked"
+        return np.asarray(ok, bool) & ~near, why
+
+    return Reach(check)
+
+
 class _Recording:
     """A frame with its per-pixel points, kept for re-alignment."""
 
@@ -539,8 +556,19 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
                 blocked.append(next_T[:3, 3].copy())
                 say(f"view {k}: path blocked ({exc.message}); re-planning")
                 if k == 0 or not res.cycles:
-                    return finish("unreachable", f"the arm could not move to view {k}: "
-                                  f"{exc.message}", "unreachable")
+                    # the first view: another pose of its sphere slice, clear of the blocked
+                    pl = plan_next_view([first], np.zeros((0, 3)),
+                                        _clear_of(reach, np.stack(blocked),
+                                                  cfg.planner.proximity_m),
+                                        _score_inputs(survey_T[:3, 3], None, None, []), cam,
+                                        cfg.planner, cfg.score)
+                    if pl.base_T_cam is None:
+                        return finish("unreachable", f"the arm could not move to view {k}: "
+                                      f"{exc.message}; no other first pose is reachable "
+                                      "clear of the blocked ones", "unreachable")
+                    next_T, why = pl.base_T_cam, "first pose: " + pl.why + \
+                        " (after a blocked path)"
+                    continue
                 last = res.cycles[-1]
                 pl = replan(np.vstack([np.stack(positions)] + [np.stack(blocked)]),
                             last.hypotheses, last_inputs)

@@ -316,8 +316,9 @@ def pressure(tmp_path_factory):
     return save_scene(make_phantom("wound-pressure", seed=0), d / "scene")
 
 
-def test_nbv_scanner_returns_nothing_goes_on(nbv_cli, pressure, tmp_path,
-                                                      monkeypatch):
+def _empty_captures(monkeypatch, empty):
+    """The simulated rig's captures return no depth where ``empty(n)`` (n: the capture's
+    number from 1, the survey first)."""
     import surfcli.rig.registry as registry
 
     real = registry.build_sim
@@ -330,13 +331,18 @@ def test_nbv_scanner_returns_nothing_goes_on(nbv_cli, pressure, tmp_path,
         def capture(*ca, **ck):
             f = cap(*ca, **ck)
             n["calls"] += 1
-            if n["calls"] >= 3:  # survey, view 0, then nothing
+            if empty(n["calls"]):
                 f.depth_m[:] = 0
             return f
         rig.capture = capture
         return rig, scale
 
     monkeypatch.setattr(registry, "build_sim", build)
+
+
+def test_nbv_scanner_returns_nothing_goes_on(nbv_cli, pressure, tmp_path,
+                                                      monkeypatch):
+    _empty_captures(monkeypatch, lambda n: n >= 3)   # survey, view 0, then nothing
     run = tmp_path / "run"
     r = nbv_cli("nbv", run, "--scene", pressure, "--max-views", "4")
     # an empty view is recorded and the loop goes on (it plans around it) to a stop reason
@@ -359,25 +365,7 @@ def test_nbv_a_view_after_an_empty_one_is_classified(nbv_cli, pressure, tmp_path
     """One empty view (the second recording) and real ones after it: the views after it
     are classified with every recording's position (the recording index counts the empty
     one), and the run ends with a stop reason."""
-    import surfcli.rig.registry as registry
-
-    real = registry.build_sim
-
-    def build(*a, **kw):
-        rig, scale = real(*a, **kw)
-        cap = rig.capture
-        n = {"calls": 0}
-
-        def capture(*ca, **ck):
-            f = cap(*ca, **ck)
-            n["calls"] += 1
-            if n["calls"] == 3:  # survey, view 0, then view 1 returns nothing
-                f.depth_m[:] = 0
-            return f
-        rig.capture = capture
-        return rig, scale
-
-    monkeypatch.setattr(registry, "build_sim", build)
+    _empty_captures(monkeypatch, lambda n: n == 3)   # survey, view 0, then view 1 empty
     run = tmp_path / "run"
     r = nbv_cli("nbv", run, "--scene", pressure, "--max-views", "4")
     assert r.code == 0, r

@@ -68,6 +68,14 @@ def surface_variation(points: np.ndarray, neighbours: np.ndarray,
     return out
 
 
+def least_axes(nb: np.ndarray) -> np.ndarray:
+    """(q, 3) unit least principal axis of each neighbour set ``nb`` (q, k, 3): the normal
+    of the least-squares plane through it (Rusu 2009; unoriented)."""
+    d = nb - nb.mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(np.einsum("qki,qkj->qij", d, d))
+    return vec[:, :, 0]
+
+
 def curvature_knn(points: np.ndarray, k: int = 50) -> np.ndarray:
     """PCL curvature over each point's ``k`` nearest neighbours (one batched KD-tree
     query). See :func:`surface_variation`."""

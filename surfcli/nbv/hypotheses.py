@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from surfcli.geometry.curvature import least_axes
 from surfcli.nbv._blas import one_blas_thread
 from surfcli.nbv.voi import camera_looking_along
 
@@ -288,11 +289,7 @@ def estimate_normals(points: np.ndarray, query: np.ndarray, viewpoints: np.ndarr
             idx[todo[ok]] = sel[j[ok]]
             todo = todo[~ok]
         crop *= 2.0
-    nb = points[idx]
-    d = nb - nb.mean(axis=1, keepdims=True)
-    C = np.einsum("nki,nkj->nij", d, d)
-    _, vec = np.linalg.eigh(C)
-    n = vec[:, :, 0]
+    n = least_axes(points[idx])
     flip = np.einsum("ni,ni->n", n, viewpoints - query) < 0
     n[flip] = -n[flip]
     return n

@@ -28,6 +28,7 @@ from surfcli.errors import InputError
 from surfcli.geometry.alpha_shape import (AlphaShape, alpha_shape, apply_projection,
                                           check_not_degenerate, convex_hull,
                                           grid_subsample_2d, project_2d)
+from surfcli.geometry.curvature import least_axes
 from surfcli.geometry.sampling import farthest_point_sampling
 
 
@@ -295,11 +296,7 @@ def pca_normals(points: np.ndarray, query: np.ndarray, k: int, tree=None) -> np.
         tree = cKDTree(points)
     k = min(k, len(points))
     _, idx = tree.query(points[query], k=k, workers=-1)
-    nb = points[idx]
-    nb = nb - nb.mean(axis=1, keepdims=True)
-    cov = np.einsum("qki,qkj->qij", nb, nb)
-    _, vec = np.linalg.eigh(cov)
-    return vec[:, :, 0]
+    return least_axes(points[idx])
 
 
 def pairwise_normal_angles(normals: np.ndarray) -> np.ndarray:

@@ -703,6 +703,7 @@ def veil_points(pts: np.ndarray, viewpoint: np.ndarray, max_incidence_deg: float
     row of flying pixels lies along the rays through a silhouette, so its plane contains
     them (incidence near 90 deg), while a surface the sensor resolves faces it (real
     surfaces at such grazing angles are also dropped, as a ``ShadowPoints`` filter does)."""
+    from surfcli.geometry.curvature import least_axes
     from surfcli.rus.region_growing import knn_graph
 
     pts = np.asarray(pts, float)
@@ -711,11 +712,7 @@ def veil_points(pts: np.ndarray, viewpoint: np.ndarray, max_incidence_deg: float
     if n < 4:
         return out
     idx = knn_graph(pts, min(k + 1, n), exact_cuts=None).index
-    nb = pts[np.where(idx >= 0, idx, np.arange(n)[:, None])]                                            # (n, kk, 3), itself first
-    d = nb - nb.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", d, d)
-    _, vec = np.linalg.eigh(cov)
-    normal = vec[:, :, 0]
+    normal = least_axes(pts[np.where(idx >= 0, idx, np.arange(n)[:, None])])  # itself first
     ray = pts - np.asarray(viewpoint, float)
     ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
     cos_inc = np.abs(np.einsum("ni,ni->n", normal, ray))

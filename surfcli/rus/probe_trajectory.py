@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation, Slerp
 
 from surfcli.errors import NoAnswerError
+from surfcli.geometry.curvature import least_axes
 
 
 def pca_normals(cloud_points: np.ndarray, query: np.ndarray, radius_m: float,
@@ -105,10 +106,7 @@ def batch_pca_normals(cloud_points: np.ndarray, query: np.ndarray, k: int,
     (Rusu 2009, one batched KD-tree query and one batched eigen-solve), turned to ``up``."""
     tree = cKDTree(cloud_points)
     _, nb = tree.query(query, k=min(k, len(cloud_points)), workers=-1)
-    P = cloud_points[nb]
-    P = P - P.mean(axis=1, keepdims=True)
-    _, vec = np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))
-    n = vec[:, :, 0]
+    n = least_axes(cloud_points[nb])
     return np.where((n @ up)[:, None] >= 0, n, -n)
 
 

@@ -284,6 +284,7 @@ def fuse_recordings(recordings, voxel_m: float = 0.001, crop=None, sensor=None):
         return Cloud(np.zeros((0, 3)))
     return fuse_points(np.concatenate(P), np.concatenate(C), voxel_m)
 
+
 def _filter_sensor(config: dict):
     """The sensor model whose figures bound the mixed-pixel filter of the final fusion
     (``NbvConfig.mixed_pixel_filter``), or None when the filter is off."""
@@ -302,12 +303,8 @@ def recording_points(frame, sensor=None) -> tuple[np.ndarray, np.ndarray]:
         return frame.points_cam()
     from surfcli.registration.depth_edges import sensor_jump_mask
 
-    drop = sensor_jump_mask(frame.depth_m, float(frame.K[0, 0]), sensor)
-    v, u = np.nonzero(frame.valid() & ~drop)
-    z = frame.depth_m[v, u].astype(np.float64)
-    fx, fy, cx, cy = frame.K[0, 0], frame.K[1, 1], frame.K[0, 2], frame.K[1, 2]
-    pts = np.column_stack(((u - cx) * z / fx, (v - cy) * z / fy, z))
-    return pts, frame.color[v, u]
+    return frame.points_cam(drop=sensor_jump_mask(frame.depth_m, float(frame.K[0, 0]),
+                                                  sensor))
 
 
 def _clear_of(reach, blocked: np.ndarray, radius: float):
@@ -319,7 +316,7 @@ def _clear_of(reach, blocked: np.ndarray, radius: float):
     def check(T):
         T = np.asarray(T, float).reshape(-1, 4, 4)
         ok, why = reach.check(T)
-        near = (np.linalg.norm(T[:, None, :3, 3] - blocked[None], axis=2) < radius).any(1)
+        near = _near_any(T[:, :3, 3], blocked, radius)
         why = np.asarray(why, object).copy()
         why[near] = "the path to a pose this close was blocked"
         return np.asarray(ok, bool) & ~near, why

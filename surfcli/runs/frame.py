@@ -57,10 +57,10 @@ class Frame:
         """(h, w) bool: pixels with a depth measurement."""
         return self.depth_m > 0
 
-    def points_cam(self) -> tuple[np.ndarray, np.ndarray]:
+    def points_cam(self, drop: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Back-project valid pixels: (n, 3) float64 points in the camera frame and their
-        (n, 3) uint8 colours."""
-        v, u = np.nonzero(self.valid())
+        (n, 3) uint8 colours; ``drop``: (h, w) bool, pixels left out."""
+        v, u = np.nonzero(self.valid() if drop is None else self.valid() & ~drop)
         z = self.depth_m[v, u].astype(np.float64)
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         pts = np.column_stack(((u - cx) * z / fx, (v - cy) * z / fy, z))

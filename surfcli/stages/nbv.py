@@ -52,8 +52,8 @@ def run(run, config: Config) -> StageResult:
 
     from surfcli import console
     from surfcli.errors import InputError
-    from surfcli.nbv.loop import run_nbv
     from surfcli.measure.bedcheck import bed_check
+    from surfcli.nbv.loop import run_nbv
     from surfcli.nbv.rigs import WOUND_BASE_XYZ, RecordingRig, wound_rig_file
     from surfcli.report.nbv_figure import draw_cycle_figure
     from surfcli.rig.capture import CaptureConfig

@@ -14,14 +14,17 @@ import numpy as np
 from surfcli.geometry.jit import njit
 
 
-def covariances(points: np.ndarray, neighbours: np.ndarray, threads: int = 2,
+def covariances(points: np.ndarray, neighbours: np.ndarray, threads: int | None = None,
                 k: int | None = None) -> np.ndarray:
     """(n, 3, 3) float64 covariance (divided by k) of each row's neighbourhood, the first
     ``k`` (all when None) of the row's ``neighbours``, computed in ``threads`` contiguous
-    parts of the rows (the loop releases the GIL). The columns are read in place, so a
+    parts of the rows (default two, fewer under ``SURFCLI_THREADS``: ``surfcli.cores``) (the loop releases the GIL). The columns are read in place, so a
     neighbour list wider than ``k`` is not copied."""
     from concurrent.futures import ThreadPoolExecutor
 
+    from surfcli import cores
+
+    threads = cores.threads(2) if threads is None else int(threads)
     pts = np.ascontiguousarray(points, dtype=np.float64)
     nb = np.ascontiguousarray(neighbours, dtype=np.int64)
     k = nb.shape[1] if k is None else int(k)

@@ -27,7 +27,7 @@ Jobs (``JOBS``):
 
 Parallelism comes from Dask: a task runs one stage at a time in one thread, so ``optimize``
 runs its agents in the task's process (``workers`` = 1) rather than a pool of its own, and the
-BLAS, OpenMP and numba thread pools of a worker are capped (``thread_env``, and
+BLAS, OpenMP and numba thread pools of a worker and surfcli's own loops (Embree casts, ``surfcli.cores``) are capped (``thread_env``, and
 ``jobs/threadcap.ThreadCap`` on workers this batch did not start), so N workers use N cores and do not oversubscribe them.
 
 Retries: a task whose worker died (``KilledWorker``) is submitted again, up to ``retries``
@@ -854,7 +854,7 @@ def run_batch(manifest: str | os.PathLike, out: str | os.PathLike,
 def _run_serial(todo, out, opts, results, checkpoint) -> None:
     from surfcli import console
 
-    env = thread_env(opts.threads_per_worker)
+    env = thread_env(opts.threads_per_worker, own_loops=False)
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:

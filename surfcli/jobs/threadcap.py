@@ -30,3 +30,8 @@ class ThreadCap(WorkerPlugin):
         from threadpoolctl import threadpool_limits
 
         self._limits = threadpool_limits(self.threads)  # the limit lasts while it is held
+
+    def teardown(self, worker=None) -> None:
+        if self._limits is not None:
+            self._limits.restore_original_limits()
+            self._limits = None

@@ -215,7 +215,7 @@ _GRID_SAMPLE = 64
 """Points whose k-th neighbour distance sets the grid's cell size (:func:`_grid_knn`)."""
 
 
-def _grid_knn(p32: np.ndarray, k: int, threads: int = 2):
+def _grid_knn(p32: np.ndarray, k: int, threads: int | None = None):
     """(n, k) neighbour indices and FLANN float32 squared distances, nearest first (equal
     distances: lower index first), by an exact search on a uniform grid, and (n,) the
     distance of the (k + 1)-th neighbour (inf when k = n).
@@ -227,13 +227,15 @@ def _grid_knn(p32: np.ndarray, k: int, threads: int = 2):
     the distance from the point to the outside of the cells searched, see
     :func:`surfcli.rus.region_growing_jit.grid_knn_cells`); the other rows are searched
     again over the 125 cells around them, and what remains (isolated points) by
-    :func:`_exact_knn_rows`, ranked the same way. Two threads share the cells (the compiled loop releases
+    :func:`_exact_knn_rows`, ranked the same way. Two threads (fewer under ``SURFCLI_THREADS``, ``surfcli.cores``) share the cells (the compiled loop releases
     the GIL); each row is computed by one thread alone, so the result does not depend on
     their timing."""
     from concurrent.futures import ThreadPoolExecutor
 
+    from surfcli import cores
     from surfcli.rus import region_growing_jit as jit
 
+    threads = cores.threads(2) if threads is None else int(threads)
     n = len(p32)
     kr = min(n, k + 1)
     out_i = np.empty((n, k), np.int64)

@@ -142,8 +142,9 @@ class SceneRaycaster:
     ----------
     scene : Scene
         Meshes in the scene frame (metres). Casts take rays in the same frame.
-    nthreads : int
-        Threads for Embree; 0 lets Open3D decide (all cores). Benchmarks pass 1.
+    nthreads : int or None
+        Threads for Embree; 0 lets Open3D decide (all cores). Benchmarks pass 1. None (the
+        default): ``surfcli.cores.embree_threads()``, 0 unless ``SURFCLI_THREADS`` caps it.
     """
 
     #: Use the compiled loops of ``surfcli.rig.sim.kernels`` when numba is installed (same
@@ -157,12 +158,14 @@ class SceneRaycaster:
     #: go through Embree.
     primary: str = "raster"
 
-    def __init__(self, scene: Scene, nthreads: int = 0):
+    def __init__(self, scene: Scene, nthreads: int | None = None):
         import open3d as o3d
+
+        from surfcli import cores
 
         self._o3d = o3d
         self.scene = scene
-        self.nthreads = int(nthreads)
+        self.nthreads = cores.embree_threads() if nthreads is None else int(nthreads)
         self._rc = o3d.t.geometry.RaycastingScene()
         self._raster = None
         n_tri, n_vert = [], []

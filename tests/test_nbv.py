@@ -575,3 +575,58 @@ def test_exact_oracle_rejects_malformed_input():
         min_views_exact(M, 1.5)
     with pytest.raises(ValueError, match="no view sees"):
         exact_oracle(np.zeros((2, 4), bool), 2)
+
+
+def test_a_view_predicted_to_see_nothing_is_not_taken():
+    """Eq. 1 gives a hypothesis that sees no deficient point a score from its distance and
+    cluster-size terms alone; the planner does not take it (nor a sphere-slice pose that
+    sees nothing), unless told to with ``min_visible = 0``."""
+    from surfcli.nbv.hypotheses import Hypothesis
+    from surfcli.nbv.planner import PlannerConfig, Reach, plan_next_view
+
+    cam = Camera(np.array([[600, 0, 320], [0, 600, 240], [0, 0, 1.0]]), 640, 480, 0.3, 1.2)
+    up = np.array([0.0, 0, 1])
+    # a frontier patch on the plane z = 0 at x = +0.5; the hypotheses look at x = -0.5
+    fp = np.column_stack((np.full(50, 0.5), np.linspace(-0.02, 0.02, 50), np.zeros(50)))
+    inputs = dict(previous_position=np.array([0.0, 0, 1.0]), frontier_points=fp,
+                  frontier_normals=np.tile(up, (50, 1)), dplane_centres=np.zeros((0, 3)),
+                  dplane_normals=np.zeros((0, 3)), dplane_sizes=np.zeros(0, np.int64))
+
+    def hyps():
+        T = camera_looking_along(np.array([[-0.5, 0, 0.65], [-0.5, 0.1, 0.65]]), -up[None])
+        hs = [Hypothesis(t, "dplane", 40, np.array([-0.5, y, 0.0])) for t, y in zip(T, (0, .1))]
+        s, nv, _ = score_poses(T, np.array([40.0, 30.0]), cam=cam, **inputs)
+        for h, a, b in zip(hs, s, nv):
+            h.score, h.n_visible = float(a), int(b)
+        return hs
+
+    every = Reach(lambda X: (np.ones(len(X), bool), np.full(len(X), "ok", object)))
+    hs = hyps()
+    assert [h.n_visible for h in hs] == [0, 0] and min(h.score for h in hs) > 0
+    plan = plan_next_view(hs, np.zeros((0, 3)), every, inputs, cam)
+    assert plan.base_T_cam is None and plan.chosen == -1
+    assert all("sees 0 deficient points (< 1)" in h.status for h in hs)
+    # the hypotheses' own poses out of reach: not replaced by a sphere pose either (with the
+    # paper's rule, one of their sphere slice's, which see nothing, is taken)
+    own = np.stack([h.base_T_cam[:3, 3] for h in hs])
+
+    def not_own(X):
+        ok = np.linalg.norm(X[:, None, :3, 3] - own[None], axis=2).min(axis=1) > 1e-6
+        return ok, np.where(ok, "ok", "out_of_reach")
+    hs = hyps()
+    plan = plan_next_view(hs, np.zeros((0, 3)), Reach(not_own), inputs, cam)
+    assert plan.base_T_cam is None and plan.sphere_candidates == 0
+    assert all("sees 0 deficient points" in h.status for h in hs)
+    plan = plan_next_view(hyps(), np.zeros((0, 3)), Reach(not_own), inputs, cam,
+                          PlannerConfig(min_visible=0))
+    assert plan.via_sphere and plan.base_T_cam is not None
+    hs = hyps()
+    plan = plan_next_view(hs, np.zeros((0, 3)), every, inputs, cam, PlannerConfig(min_visible=0))
+    assert plan.chosen == 0 and plan.base_T_cam is not None  # the paper's rule takes it
+    # a hypothesis that sees the patch is taken
+    T = camera_looking_along(np.array([[0.5, 0, 0.65]]), -up[None])
+    h = Hypothesis(T[0], "frontier", 50, np.array([0.5, 0, 0.0]))
+    s, nv, _ = score_poses(T, np.array([50.0]), cam=cam, **inputs)
+    h.score, h.n_visible = float(s[0]), int(nv[0])
+    plan = plan_next_view(hyps() + [h], np.zeros((0, 3)), every, inputs, cam)
+    assert h.n_visible == 50 and plan.chosen == 2

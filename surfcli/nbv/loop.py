@@ -15,7 +15,7 @@ recording made so far; ``raise_if_failed`` turns it into exit code 1.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -522,8 +522,10 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
     say(f"wound {k} at {np.round(fp.point, 3).tolist()} (base frame)")
     first = Hypothesis(fp.base_T_cam, "first", 0, fp.point.copy())
     first.score = 0.0
+    # the first view is aimed at the detection: nothing is known yet, so nothing is deficient
+    first_cfg = replace(cfg.planner, min_visible=0)
     plan = plan_next_view([first], np.zeros((0, 3)), reach, _score_inputs(survey_T[:3, 3],
-                          None, None, []), cam, cfg.planner, cfg.score)
+                          None, None, []), cam, first_cfg, cfg.score)
     if plan.base_T_cam is None:
         return finish("unreachable", "the wound is outside every reachable view (first pose "
                       "and its sphere slice)", "unreachable")
@@ -558,7 +560,7 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
                                         _clear_of(reach, np.stack(blocked),
                                                   cfg.planner.proximity_m),
                                         _score_inputs(survey_T[:3, 3], None, None, []), cam,
-                                        cfg.planner, cfg.score)
+                                        first_cfg, cfg.score)
                     if pl.base_T_cam is None:
                         return finish("unreachable", f"the arm could not move to view {k}: "
                                       f"{exc.message}; no other first pose is reachable "
@@ -614,7 +616,7 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
                 return finish("max views")
             if k == 0 or not res.cycles[:-1]:
                 pl = plan_next_view([first], np.stack(positions), reach, _score_inputs(
-                    survey_T[:3, 3], None, None, []), cam, cfg.planner, cfg.score)
+                    survey_T[:3, 3], None, None, []), cam, first_cfg, cfg.score)
                 hyps_prev = [first]
             else:
                 hyps_prev = next(c for c in reversed(res.cycles) if not c.empty).hypotheses
@@ -754,8 +756,8 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
                       res.voi)
             plan = gain_plan(np.stack(positions), hyps)
         elif k + 1 < cfg.max_views:
-            pcfg = PlannerConfig(**{**asdict(cfg.planner),
-                                    "min_visible": int(cfg.min_gain_ratio * best_nv)})
+            pcfg = replace(cfg.planner, min_visible=max(cfg.planner.min_visible,
+                                                        int(cfg.min_gain_ratio * best_nv)))
             plan = plan_next_view(hyps, np.stack(positions), reach, inputs, cam, pcfg,
                                   cfg.score)
             if plan.base_T_cam is not None and plan.chosen >= 0:
@@ -902,8 +904,6 @@ def _plan_bed(bed, positions: np.ndarray, reach, guard: ViewGuard, known, cam: C
     known scene when ``known``), and §5.6's planner (reach, sphere slice, proximity to
     earlier recordings), taking only a view that sees at least one target.
     ``stop = "incomplete"`` when none does."""
-    from dataclasses import replace
-
     from surfcli.nbv.unknown_space import candidate_views
 
     pts, nrm = bed.unseen_targets(1e-3)
@@ -920,7 +920,7 @@ def _plan_bed(bed, positions: np.ndarray, reach, guard: ViewGuard, known, cam: C
     hyps = _guarded(hyps, guard)
     inputs = _score_inputs(prev_position, pts, nrm, [], 1.0, known)
     _score(hyps, cam, cfg, inputs)
-    pcfg = PlannerConfig(**{**asdict(cfg.planner), "min_visible": 1})
+    pcfg = replace(cfg.planner, min_visible=max(1, cfg.planner.min_visible))
     plan = plan_next_view(hyps, positions, reach, inputs, cam, pcfg, cfg.score)
     what = (f"{len(pts)} unseen bed targets of 1 mm in {len(centres)} clusters, "
             f"{n_cand} candidate views, {len(hyps)} past the view guard")

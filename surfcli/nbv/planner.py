@@ -38,10 +38,14 @@ class PlannerConfig:
     """Poses per ring."""
     max_hypotheses: int = 200
     """Hypotheses tried, best first (bounds the work when nothing is reachable)."""
-    min_visible: int = 0
-    """A hypothesis (or sphere-slice pose) that sees fewer deficient points (N_v) than this
-    is not taken (the loop sets it from ``NbvConfig.min_gain_ratio``); 0: no limit, as the
-    paper."""
+    min_visible: int = 1
+    """A hypothesis (or sphere-slice pose) that sees fewer deficient points (N_v: frontier
+    points and DPlane edge points that pass the frustum, incidence and occlusion tests)
+    than this is not taken; the loop raises it from ``NbvConfig.min_gain_ratio``. With 0
+    (the paper) a view predicted to see nothing is still taken for Eq. 1's distance and
+    cluster-size terms alone: over the 30 runs of the wound phantoms at the defaults
+    (docs/nbv.md), 23 views came back empty and every one of them had been predicted to
+    see no deficient point."""
 
 
 @dataclass

@@ -235,6 +235,36 @@ def _plan_bed_area(sc, rim, c, n, e1, e2, h: float = 0.00025, sectors: int = 12)
     return float(area.sum()), np.bincount(k, weights=area, minlength=sectors).tolist()
 
 
+def bed_area_grid_orientations(scene_dir: Path, turns=(0, 15, 30, 45, 60, 75)) -> dict:
+    """The true bed area (``truth``'s ``_plan_bed_area``, the same rim, normal and 0.25 mm
+    grid) with the grid turned about the normal by each of ``turns`` (degrees) from the
+    scene's x axis projected on the rim's plane (one reference for every visit of a phantom;
+    ``truth`` orients it along the rim's principal axis). A height field triangulated on a
+    grid spans a near-vertical wall or a step (an undercut's mouth) by a staircase of
+    triangles whose area depends on the step's direction to the grid, so the spread over
+    the turns is the truth's own numerical uncertainty on steep walls (m^2: ``areas``,
+    ``spread`` = max - min, and ``principal_turn_deg``: where ``truth``'s grid lies)."""
+    from surfcli.rig.sim.scene import load_scene
+
+    sc = load_scene(scene_dir)
+    rim = np.asarray(sc.polylines["wound_boundary"], float)
+    c = rim.mean(axis=0)
+    _, _, vt = np.linalg.svd(rim - c, full_matrices=False)
+    n = vt[2]
+    wound = next(m for m in sc.meshes if m.role == "wound")
+    if np.mean((wound.vertices - c) @ n) > 0:
+        n = -n
+    x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    x /= np.linalg.norm(x)
+    y = np.cross(n, x)
+    areas = []
+    for t in np.radians(np.asarray(turns, float)):
+        e1 = np.cos(t) * x + np.sin(t) * y
+        areas.append(_plan_bed_area(sc, rim, c, n, e1, np.cross(n, e1))[0])
+    return {"turns_deg": list(turns), "areas": areas, "spread": max(areas) - min(areas),
+            "principal_turn_deg": float(np.degrees(np.arctan2(vt[0] @ y, vt[0] @ x)))}
+
+
 def _visible_wound_area(sc, wound, c, n) -> float:
     """Area of the wound triangles seen from a viewpoint 25 cm above the opening's centre
     (the ray from each triangle's centre to it is unobstructed): the wound surface that a
@@ -414,20 +444,14 @@ def compare_markdown(pairs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def split_volume_error(run_dir: Path, scene_dir: Path) -> dict:
-    """The volume's error on one recording split by where it comes from (ml): the skin
-    model (its height minus the intact skin's, inside the rim), the recorded bed (the plan
-    view's top minus the generator's first surface below, on recorded pixels), the fill of
-    unrecorded pixels (the same on them), and the rim (the true open cavity outside the rim
-    minus the rim's pixels with none). The recording is first registered to the generator's
-    meshes by point-to-plane ICP (the base frame's recording sits a millimetre or two from
-    the scene's), so that the per-pixel truth is the generator's surfaces ray cast along the
-    measurement's columns and the intact skin found by bisection on its signed distance."""
+def _registered_measurement(run_dir: Path, scene_dir: Path):
+    """``measure_wound`` on the run's recording registered to the generator's meshes by
+    point-to-plane ICP (the base frame's recording sits a millimetre or two from the
+    scene's), in the scene frame: (the measurement, the generator's geometry, an Open3D ray
+    casting scene of its subject and wound meshes)."""
     import open3d as o3d
-    from scipy import ndimage
 
     from surfcli.measure.colour_reg import register_recording
-    from surfcli.measure.planview import fill_nearest
     from surfcli.measure.wound import measure_wound
     from surfcli.rig.sim.scene import load_scene
     from surfcli.runs.clouds import read_cloud
@@ -452,11 +476,164 @@ def split_volume_error(run_dir: Path, scene_dir: Path) -> dict:
             o3d.pipelines.registration.TransformationEstimationPointToPlane())
         src.transform(r.transformation)
     m = measure_wound(np.asarray(src.points), colors)
-    f, grid = m.frame, m.grid
     rs = o3d.t.geometry.RaycastingScene()
     for mesh in meshes:
         rs.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
                          o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    return m, g, rs
+
+
+def split_bed_area_error(run_dir: Path, scene_dir: Path, h: float = 0.00025) -> dict:
+    """The bed area's error on one recording split by where it comes from (cm^2), on the
+    recording registered to the generator's meshes (``_registered_measurement``). The true
+    surface is the generator's, ray cast along the measurement's ``-n`` on an ``h`` grid
+    and triangulated as a height field (as ``truth`` does along the generator rim's
+    normal); each true triangle belongs to the measured bed triangle over its centre. Per
+    measured triangle k (area a_k, unrecorded share g_k, true area under it t_k, all times
+    the measurement's plan-area scale):
+
+    - ``recorded``: sum (a_k - t_k) over the triangles farther than 3 mm (plan) from every
+      bridged one (g_k > 0): recorded surface;
+    - the bridged spans and their 3 mm borders (a span's ends and the walls beside it move
+      sideways between the measured and the true surface, so the true area beside a span
+      lands under its neighbours), split into ``bridged_mouth`` (within 3 mm of a bridged
+      triangle over an undermined pocket's mouth: a true triangle under it has a corner on
+      a column whose ray, past the first surface, leaves the body into the wound cavity,
+      i.e. under a flap) and ``bridged_wall`` (the rest: walls and floor no view recorded);
+    - ``footprint``: sum t_k minus the true surface inside the measured rim (the kept
+      triangles reach past the rim; the scale to the rim's plan area);
+    - ``rim``: the true surface inside the measured rim minus inside the generator's rim
+      (both in the measurement's plan), with the parts inside one rim only
+      (``rim_outside_true``: inside the measured rim only, ``rim_inside_true``: inside the
+      generator's only);
+    - ``frame``: the true surface inside the generator's rim seen along the measurement's
+      normal minus along the rim plane's (``truth``'s).
+
+    They sum to the error against ``truth``'s ``bed_area``."""
+    from matplotlib.path import Path as MplPath
+
+    import open3d as o3d
+
+    from surfcli.rig.sim.scene import load_scene
+
+    m, g, rs = _registered_measurement(run_dir, scene_dir)
+    f, bt = m.frame, m.bed
+    sc = load_scene(scene_dir)
+    gen_rim = f.to_uvh(np.asarray(sc.polylines["wound_boundary"], float))[:, :2]
+    lo = np.minimum(bt.tri[:, :, :2].reshape(-1, 2).min(axis=0), gen_rim.min(axis=0)) - 0.002
+    hi = np.maximum(bt.tri[:, :, :2].reshape(-1, 2).max(axis=0), gen_rim.max(axis=0)) + 0.002
+    us, vs = np.arange(lo[0], hi[0], h), np.arange(lo[1], hi[1], h)
+    U, V = np.meshgrid(us, vs, indexing="ij")
+    top = float(np.max(bt.tri[:, :, 2])) + 0.02
+    start = f.to_xyz(np.column_stack((U.ravel(), V.ravel(), np.full(U.size, top))))
+    down = np.tile(-f.n, (len(start), 1))
+
+    def cast(p):
+        r = rs.cast_rays(o3d.core.Tensor(np.hstack((p, down)).astype(np.float32)))
+        return r["t_hit"].numpy().astype(float)
+
+    t1 = cast(start)
+    W = np.where(np.isfinite(t1), top - t1, np.nan).reshape(U.shape)
+    # under a flap: past the first surface the ray leaves the body (second hit) into the
+    # cavity (the wound's open space inside the intact body) before its third hit
+    p1 = start + np.nan_to_num(t1)[:, None] * down + 1e-5 * down
+    t2 = cast(p1)
+    p2 = p1 + np.nan_to_num(t2)[:, None] * down + 1e-5 * down
+    t3 = cast(p2)
+    mid = p2 + 0.5 * np.nan_to_num(t3, posinf=0.0)[:, None] * down
+    under = (np.isfinite(t1) & np.isfinite(t2) & np.isfinite(t3)
+             & (g.intact_sdf(mid) < 0) & (g.sdf(mid) > 0)).reshape(U.shape)
+    P = np.stack((U, V, W), axis=-1)
+    a, b, cc, d = P[:-1, :-1], P[1:, :-1], P[:-1, 1:], P[1:, 1:]
+    ua, ub, uc, ud = under[:-1, :-1], under[1:, :-1], under[:-1, 1:], under[1:, 1:]
+    tris = np.concatenate([np.stack((a, b, d), axis=-2).reshape(-1, 3, 3),
+                           np.stack((a, d, cc), axis=-2).reshape(-1, 3, 3)])
+    flap = np.concatenate([(ua | ub | ud).ravel(), (ua | ud | uc).ravel()])
+    ok = np.all(np.isfinite(tris[:, :, 2]), axis=1)
+    tris, flap = tris[ok], flap[ok]
+    cen = tris[:, :, :2].mean(axis=1)
+    ta = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]),
+                              axis=1)
+    in_meas = MplPath(m.rim_uv).contains_points(cen)
+    in_true = MplPath(gen_rim).contains_points(cen)
+    # each true triangle to the measured bed triangle over its centre
+    simplex = bt.delaunay.find_simplex(cen)
+    k_of = np.full(len(bt.delaunay.simplices), -1)
+    k_of[bt.kept] = np.arange(len(bt.kept))
+    k = np.where(simplex >= 0, k_of[np.maximum(simplex, 0)], -1)
+    hit = k >= 0
+    nk = len(bt.kept)
+    t_k = np.bincount(k[hit], weights=ta[hit], minlength=nk)
+    mouth_k = np.bincount(k[hit], weights=(ta * flap)[hit], minlength=nk) > 0
+    s_ = bt.scale
+    err = (bt.area - t_k) * s_
+    # a bridged span's ends and the walls beside it shift sideways between the measured and
+    # the true surface (the upper envelope, the unrecorded span's straight fill), so the
+    # true area beside a span lands under its neighbours: the bridged part is the triangles
+    # within ``near`` of a bridged one (the mouth's: of one over a flap)
+    from scipy.spatial import cKDTree
+
+    near = 0.003
+    cen_k = bt.tri[:, :, :2].mean(axis=1)
+    br = bt.gap > 0
+    mo = br & mouth_k
+    d_br = cKDTree(cen_k[br]).query(cen_k)[0] if br.any() else np.full(nk, np.inf)
+    d_mo = cKDTree(cen_k[mo]).query(cen_k)[0] if mo.any() else np.full(nk, np.inf)
+    by_br, by_mo = d_br <= near, d_mo <= near
+    tr = truth(scene_dir)
+    T_meas, T_gen_f = float(ta[in_meas].sum()), float(ta[in_true].sum())
+    out = {"run": run_dir.name,
+           "bed_area": float(bt.area.sum() * s_), "truth": tr["bed_area"],
+           "bridged": float((bt.area * bt.gap).sum() * s_),
+           "bridged_mouth_area": float((bt.area * bt.gap * mouth_k).sum() * s_),
+           "recorded": float(np.sum(err[~by_br])),
+           "bridged_mouth": float(np.sum(err[by_mo])),
+           "bridged_wall": float(np.sum(err[by_br & ~by_mo])),
+           "footprint": float(t_k.sum() * s_) - T_meas,
+           "rim": T_meas - T_gen_f,
+           "rim_outside_true": float(ta[in_meas & ~in_true].sum()),
+           "rim_inside_true": float(ta[in_true & ~in_meas].sum()),
+           "frame": T_gen_f - tr["bed_area"],
+           "uncertainty": m.measures["bed_area"]["uncertainty"]}
+    # where: per twelfth of the opening (counter-clockwise from e1 about the generator
+    # rim's centroid) the local error (recorded + bridged) and the rim's, and the plan
+    # area between the two rims
+    c0 = gen_rim.mean(axis=0)
+
+    def sector(uv):
+        ang = np.mod(np.arctan2(uv[:, 1] - c0[1], uv[:, 0] - c0[0]), 2 * np.pi)
+        return np.minimum((ang / (2 * np.pi) * 12).astype(int), 11)
+
+    sk = sector(bt.tri[:, :, :2].mean(axis=1))
+    st = sector(cen)
+    plan_a = 0.5 * h * h
+    out["rim_plan_outside_true"] = float(np.sum(in_meas & ~in_true)) * plan_a
+    out["rim_plan_inside_true"] = float(np.sum(in_true & ~in_meas)) * plan_a
+    out["sector_local"] = np.round(np.bincount(sk, weights=err, minlength=12) * 1e4, 2).tolist()
+    out["sector_bridged"] = np.round(np.bincount(sk, weights=bt.area * bt.gap * s_,
+                                                 minlength=12) * 1e4, 2).tolist()
+    out["sector_rim"] = np.round((np.bincount(st, weights=ta * in_meas, minlength=12)
+                                  - np.bincount(st, weights=ta * in_true, minlength=12))
+                                 * 1e4, 2).tolist()
+    out["error"] = out["bed_area"] - out["truth"]
+    return {key: (v * 1e4 if isinstance(v, float) else v) for key, v in out.items()}
+
+
+def split_volume_error(run_dir: Path, scene_dir: Path) -> dict:
+    """The volume's error on one recording split by where it comes from (ml): the skin
+    model (its height minus the intact skin's, inside the rim), the recorded bed (the plan
+    view's top minus the generator's first surface below, on recorded pixels), the fill of
+    unrecorded pixels (the same on them), and the rim (the true open cavity outside the rim
+    minus the rim's pixels with none). The recording is first registered to the generator's
+    meshes by point-to-plane ICP (the base frame's recording sits a millimetre or two from
+    the scene's), so that the per-pixel truth is the generator's surfaces ray cast along the
+    measurement's columns and the intact skin found by bisection on its signed distance."""
+    from scipy import ndimage
+
+    from surfcli.measure.planview import fill_nearest
+
+    m, g, rs = _registered_measurement(run_dir, scene_dir)
+    f, grid = m.frame, m.grid
 
     def at(uv, h):
         return f.origin + uv[:, 0:1] * f.e1 + uv[:, 1:2] * f.e2 + h[:, None] * f.n
@@ -534,6 +711,11 @@ if __name__ == "__main__" and "--split" in sys.argv:
     print(json.dumps({key: (round(v, 3) if isinstance(v, float) else v) for key, v in
                       split_volume_error(OUT / f"{k}-s{sd}-{sn}-n{sd}",
                                          OUT / "scenes" / f"{k}-s{sd}").items()}))
+if __name__ == "__main__" and "--split-bed" in sys.argv:
+    # the bed area's error split by source: --split-bed RUN_NAME SCENE_NAME
+    rn, sn = sys.argv[sys.argv.index("--split-bed") + 1:][:2]
+    print(json.dumps({key: (round(v, 3) if isinstance(v, float) else v) for key, v in
+                      split_bed_area_error(OUT / rn, OUT / "scenes" / sn).items()}))
 if __name__ == "__main__" and "--case" in sys.argv:
     # one case: --case KIND SEED SENSOR
     k, sd, sn = sys.argv[sys.argv.index("--case") + 1:][:3]

@@ -569,3 +569,24 @@ def test_stage_refuses_a_malformed_nbv_summary(tmp_path, cli):
         assert r.code == 2, r.err
         assert says in r.err and "Traceback" not in r.err
         assert (root / "measure" / "measure.json").read_text() == "{}"
+
+
+def test_bed_triangles_are_the_bed_area_and_its_bridged_part():
+    """The measurement keeps the bed area's triangles (``WoundMeasurement.bed``): scaled,
+    they sum to the bed area and, weighted by their unrecorded shares, to ``bridged_m2``;
+    their plan area scaled is the rim's plan area; each is a simplex of the plan
+    triangulation it names. On the undercut pit (a known bed area, its mouth bridged)."""
+    a, h, t = 0.015, 0.008, 0.002
+    pts, col = _undercut_pit(a, h, t)
+    m = measure_wound(pts, col)
+    bt, q = m.bed, m.measures["bed_area"]
+    assert float(bt.area.sum() * bt.scale) == pytest.approx(q["value"], rel=1e-12)
+    assert float((bt.area * bt.gap).sum() * bt.scale) == pytest.approx(q["bridged_m2"],
+                                                                       rel=1e-12)
+    assert q["value"] == pytest.approx(np.pi * a * a + 2 * np.pi * a * h, rel=0.02)
+    tp = bt.tri[:, :, :2]
+    plan = 0.5 * np.abs(np.cross(tp[:, 1] - tp[:, 0], tp[:, 2] - tp[:, 0]))
+    assert float(plan.sum() * bt.scale) == pytest.approx(
+        float(m.mask.sum()) * m.grid.px ** 2, rel=1e-9)
+    assert np.allclose(bt.delaunay.points[bt.delaunay.simplices[bt.kept]], tp)
+    assert np.all((bt.gap >= 0) & (bt.gap <= 1)) and bt.gap.max() > 0.5   # the mouth

@@ -29,7 +29,7 @@ arm (``unseen_audit``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -124,6 +124,8 @@ class WoundMeasurement:
     spacing: float
     body_axis: str
     wound_points: np.ndarray
+    bed: Any = None
+    """The bed area's triangles (``BedTriangles``), or None."""
 
     def body(self) -> dict[str, Any]:
         return {"complete": self.complete, "missing": self.missing,
@@ -481,7 +483,10 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
 
     a_bed = area_factor(np.where(mask, top, S))   # tissue shares' weights
     a_skin = area_factor(S)
-    bed_area, bed_gap = _bed_area(uvh_k, grid, mask, region, A_plan, sigma_h, spacing)
+    bed_tris = _bed_triangles(uvh_k, grid, mask, region, A_plan, sigma_h, spacing)
+    bed_area, bed_gap = ((float(bed_tris.area.sum() * bed_tris.scale),
+                          float((bed_tris.area * bed_tris.gap).sum() * bed_tris.scale))
+                         if bed_tris is not None else (float("nan"), float("nan")))
     A_poly = rimlib.polygon_area(rim_uv)
     opening_area = A_poly * float(a_skin[mask].mean())
     c3 = rim_xyz - rim_xyz.mean(axis=0)
@@ -656,7 +661,8 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
         frame=frame, grid=grid, rim_xyz=rim_xyz, rim_uv=rim_uv, rim_source=source,
         measures=meas, tissue=tissue, complete=not missing, missing=missing, notes=notes,
         skin_model=skin_model, depth=D_in, mask=mask, sigma_h=sigma_h, spacing=spacing,
-        body_axis="known" if body_axis is not None else "unknown", wound_points=wpts)
+        body_axis="known" if body_axis is not None else "unknown", wound_points=wpts,
+        bed=bed_tris)
 
 
 def _occluded_next_to(region: np.ndarray, seen: np.ndarray, min_px: float) -> np.ndarray:
@@ -749,8 +755,21 @@ def _oriented(frame, ring_pts: np.ndarray, wound_pts: np.ndarray):
     return PlanFrame(frame.origin, frame.e1, -frame.e2, -frame.n)
 
 
-def _bed_area(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> float:
-    """Area of the recorded surface inside the rim: the plan view's top points (each
+class BedTriangles(NamedTuple):
+    """The bed area's triangles: ``tri`` (k, 3, 3) in the wound frame (u, v, h), ``area``
+    (k,) their areas, ``gap`` (k,) the unrecorded share of each, ``scale`` the factor that
+    makes their plan area the rim's; ``delaunay`` the plan triangulation they are taken from
+    and ``kept`` the indices of its simplices that they are."""
+    tri: np.ndarray
+    area: np.ndarray
+    gap: np.ndarray
+    scale: float
+    delaunay: object
+    kept: np.ndarray
+
+
+def _bed_triangles(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> BedTriangles | None:
+    """The triangles of the recorded surface inside the rim: the plan view's top points (each
     pixel's own, at its recorded position) triangulated in the plane (Delaunay) and lifted
     to their heights; the triangles with a vertex inside the rim are summed. A steep
     wall's points are the tops of their pixels along the rim, so the triangles between them
@@ -773,7 +792,7 @@ def _bed_area(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> float:
     sel = region & (grid.top_index >= 0)
     p = uvh[grid.top_index[sel]].copy()
     if len(p) < 3:
-        return float("nan"), float("nan")
+        return None
     # the upper envelope: each top takes the highest top within 1.5 spacings (a wall's
     # pixel whose own top is a point part-way down the wall joins the wall's top)
     pr = cKDTree(p[:, :2]).query_pairs(1.5 * spacing, output_type="ndarray")
@@ -791,10 +810,12 @@ def _bed_area(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> float:
         cnt = 1 + np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
         for _ in range(2):
             p[:, 2] = (p[:, 2] + np.bincount(i, p[j, 2], n) + np.bincount(j, p[i, 2], n)) / cnt
-    tri = Delaunay(p[:, :2]).simplices
+    dl = Delaunay(p[:, :2])
+    tri = dl.simplices
     iu, iv, inside = grid.pixel_of(p[:, :2])
     vin = inside & mask[iu, iv]
-    t = p[tri[vin[tri].any(axis=1)]]   # a wall's triangles reach from the bed to the rim
+    kept = np.flatnonzero(vin[tri].any(axis=1))
+    t = p[tri[kept]]   # a wall's triangles reach from the bed to the rim
     area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
     # plan area of the kept triangles vs the rim's: long triangles over unseen gaps count
     # too, so scale to the plan area of the rim's pixels that were seen
@@ -820,7 +841,7 @@ def _bed_area(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> float:
         S = np.einsum("wk,nkd->nwd", W, t[long])
         ds, _ = tree.query(S.reshape(-1, 3), workers=-1)
         gap[long] = np.mean(ds.reshape(len(S), -1) > 2 * spacing, axis=1)
-    return float(area.sum() * scale), float((area * gap).sum() * scale)
+    return BedTriangles(t, area, gap, float(scale), dl, kept)
 
 
 def _skin_on_region(skin, grid, region) -> np.ndarray:

@@ -25,7 +25,8 @@ from the phantom's own geometry (``_truth``), not from the measurement's method:
 
 Run: PYTHONPATH=. nice -n 10 .venv/bin/python bench/bench_measure.py --record, then --study
 (--phoxi: the PhoXi M only), --case KIND SEED SENSOR, --split KIND SEED SENSOR (the
-volume's error split by source, ``split_volume_error``) or --compare (the recordings are cached in the folder
+volume's error split by source, ``split_volume_error``), --split-bed RUN SCENE (the bed
+area's, ``split_bed_area_error``; RUN and SCENE are folder names in the cache) or --compare (the recordings are cached in the folder
 SURFCLI_BENCH_MEASURE, default /tmp/surfcli-bench-measure; --record makes 21: 14 for the study,
 a repeat and 6 shrunk wounds for --compare). ``run()`` returns the rows for bench/run.py.
 """
@@ -483,17 +484,18 @@ def _registered_measurement(run_dir: Path, scene_dir: Path):
     return m, g, rs
 
 
-def split_bed_area_error(run_dir: Path, scene_dir: Path, h: float = 0.00025) -> dict:
+def split_bed_area_error(run_dir: Path, scene_dir: Path, h: float = 0.00025,
+                         turns=(0.0, 22.5, 45.0, 67.5)) -> dict:
     """The bed area's error on one recording split by where it comes from (cm^2), on the
     recording registered to the generator's meshes (``_registered_measurement``). The true
     surface is the generator's, ray cast along the measurement's ``-n`` on an ``h`` grid
     and triangulated as a height field (as ``truth`` does along the generator rim's
     normal); each true triangle belongs to the measured bed triangle over its centre. Per
-    measured triangle k (area a_k, unrecorded share g_k, true area under it t_k, all times
-    the measurement's plan-area scale):
+    measured triangle k (area a_k, true area under it t_k, both times the measurement's
+    plan-area scale):
 
     - ``recorded``: sum (a_k - t_k) over the triangles farther than 3 mm (plan) from every
-      bridged one (g_k > 0): recorded surface;
+      bridged one (unrecorded share > 0): recorded surface;
     - the bridged spans and their 3 mm borders (a span's ends and the walls beside it move
       sideways between the measured and the true surface, so the true area beside a span
       lands under its neighbours), split into ``bridged_mouth`` (within 3 mm of a bridged
@@ -505,12 +507,21 @@ def split_bed_area_error(run_dir: Path, scene_dir: Path, h: float = 0.00025) -> 
     - ``rim``: the true surface inside the measured rim minus inside the generator's rim
       (both in the measurement's plan), with the parts inside one rim only
       (``rim_outside_true``: inside the measured rim only, ``rim_inside_true``: inside the
-      generator's only);
-    - ``frame``: the true surface inside the generator's rim seen along the measurement's
-      normal minus along the rim plane's (``truth``'s).
+      generator's only; ``rim_plan_*``: their plan areas);
+    - ``truth_grid``: the true surface inside the generator's rim on this grid (the
+      measurement's normal, the grid turned) minus ``truth``'s (the rim plane's normal,
+      its grid along the rim's principal axis): a grid triangulated over a near-vertical
+      wall or a step spans it by a staircase whose area depends on the grid's direction
+      (``bed_area_grid_orientations``); the normals differ by < 1 degree.
 
-    They sum to the error against ``truth``'s ``bed_area``."""
+    Each term is the mean over the true grid turned by ``turns`` (degrees) in the
+    measurement's plane; ``*_spread`` is its range over them (the truth's own numerical
+    uncertainty in that term). They sum to the error against ``truth``'s ``bed_area``.
+    ``sector_*``: per twelfth of the opening (counter-clockwise from e1 about the generator
+    rim's centroid), the local error (recorded + bridged), the bridged area and the rim
+    term."""
     from matplotlib.path import Path as MplPath
+    from scipy.spatial import cKDTree
 
     import open3d as o3d
 
@@ -519,104 +530,111 @@ def split_bed_area_error(run_dir: Path, scene_dir: Path, h: float = 0.00025) -> 
     m, g, rs = _registered_measurement(run_dir, scene_dir)
     f, bt = m.frame, m.bed
     sc = load_scene(scene_dir)
+    tr = truth(scene_dir)
     gen_rim = f.to_uvh(np.asarray(sc.polylines["wound_boundary"], float))[:, :2]
-    lo = np.minimum(bt.tri[:, :, :2].reshape(-1, 2).min(axis=0), gen_rim.min(axis=0)) - 0.002
-    hi = np.maximum(bt.tri[:, :, :2].reshape(-1, 2).max(axis=0), gen_rim.max(axis=0)) + 0.002
-    us, vs = np.arange(lo[0], hi[0], h), np.arange(lo[1], hi[1], h)
-    U, V = np.meshgrid(us, vs, indexing="ij")
+    c0 = gen_rim.mean(axis=0)
+    box = np.vstack((bt.tri[:, :, :2].reshape(-1, 2), gen_rim))
+    half = float(np.max(np.linalg.norm(box - c0, axis=1))) + 0.002
     top = float(np.max(bt.tri[:, :, 2])) + 0.02
-    start = f.to_xyz(np.column_stack((U.ravel(), V.ravel(), np.full(U.size, top))))
-    down = np.tile(-f.n, (len(start), 1))
-
-    def cast(p):
-        r = rs.cast_rays(o3d.core.Tensor(np.hstack((p, down)).astype(np.float32)))
-        return r["t_hit"].numpy().astype(float)
-
-    t1 = cast(start)
-    W = np.where(np.isfinite(t1), top - t1, np.nan).reshape(U.shape)
-    # under a flap: past the first surface the ray leaves the body (second hit) into the
-    # cavity (the wound's open space inside the intact body) before its third hit
-    p1 = start + np.nan_to_num(t1)[:, None] * down + 1e-5 * down
-    t2 = cast(p1)
-    p2 = p1 + np.nan_to_num(t2)[:, None] * down + 1e-5 * down
-    t3 = cast(p2)
-    mid = p2 + 0.5 * np.nan_to_num(t3, posinf=0.0)[:, None] * down
-    under = (np.isfinite(t1) & np.isfinite(t2) & np.isfinite(t3)
-             & (g.intact_sdf(mid) < 0) & (g.sdf(mid) > 0)).reshape(U.shape)
-    P = np.stack((U, V, W), axis=-1)
-    a, b, cc, d = P[:-1, :-1], P[1:, :-1], P[:-1, 1:], P[1:, 1:]
-    ua, ub, uc, ud = under[:-1, :-1], under[1:, :-1], under[:-1, 1:], under[1:, 1:]
-    tris = np.concatenate([np.stack((a, b, d), axis=-2).reshape(-1, 3, 3),
-                           np.stack((a, d, cc), axis=-2).reshape(-1, 3, 3)])
-    flap = np.concatenate([(ua | ub | ud).ravel(), (ua | ud | uc).ravel()])
-    ok = np.all(np.isfinite(tris[:, :, 2]), axis=1)
-    tris, flap = tris[ok], flap[ok]
-    cen = tris[:, :, :2].mean(axis=1)
-    ta = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]),
-                              axis=1)
-    in_meas = MplPath(m.rim_uv).contains_points(cen)
-    in_true = MplPath(gen_rim).contains_points(cen)
-    # each true triangle to the measured bed triangle over its centre
-    simplex = bt.delaunay.find_simplex(cen)
-    k_of = np.full(len(bt.delaunay.simplices), -1)
-    k_of[bt.kept] = np.arange(len(bt.kept))
-    k = np.where(simplex >= 0, k_of[np.maximum(simplex, 0)], -1)
-    hit = k >= 0
-    nk = len(bt.kept)
-    t_k = np.bincount(k[hit], weights=ta[hit], minlength=nk)
-    mouth_k = np.bincount(k[hit], weights=(ta * flap)[hit], minlength=nk) > 0
     s_ = bt.scale
-    err = (bt.area - t_k) * s_
-    # a bridged span's ends and the walls beside it shift sideways between the measured and
-    # the true surface (the upper envelope, the unrecorded span's straight fill), so the
-    # true area beside a span lands under its neighbours: the bridged part is the triangles
-    # within ``near`` of a bridged one (the mouth's: of one over a flap)
-    from scipy.spatial import cKDTree
-
-    near = 0.003
+    nk = len(bt.kept)
+    k_of = np.full(len(bt.delaunay.simplices), -1)
+    k_of[bt.kept] = np.arange(nk)
     cen_k = bt.tri[:, :, :2].mean(axis=1)
     br = bt.gap > 0
-    mo = br & mouth_k
     d_br = cKDTree(cen_k[br]).query(cen_k)[0] if br.any() else np.full(nk, np.inf)
-    d_mo = cKDTree(cen_k[mo]).query(cen_k)[0] if mo.any() else np.full(nk, np.inf)
-    by_br, by_mo = d_br <= near, d_mo <= near
-    tr = truth(scene_dir)
-    T_meas, T_gen_f = float(ta[in_meas].sum()), float(ta[in_true].sum())
-    out = {"run": run_dir.name,
-           "bed_area": float(bt.area.sum() * s_), "truth": tr["bed_area"],
-           "bridged": float((bt.area * bt.gap).sum() * s_),
-           "bridged_mouth_area": float((bt.area * bt.gap * mouth_k).sum() * s_),
-           "recorded": float(np.sum(err[~by_br])),
-           "bridged_mouth": float(np.sum(err[by_mo])),
-           "bridged_wall": float(np.sum(err[by_br & ~by_mo])),
-           "footprint": float(t_k.sum() * s_) - T_meas,
-           "rim": T_meas - T_gen_f,
-           "rim_outside_true": float(ta[in_meas & ~in_true].sum()),
-           "rim_inside_true": float(ta[in_true & ~in_meas].sum()),
-           "frame": T_gen_f - tr["bed_area"],
-           "uncertainty": m.measures["bed_area"]["uncertainty"]}
-    # where: per twelfth of the opening (counter-clockwise from e1 about the generator
-    # rim's centroid) the local error (recorded + bridged) and the rim's, and the plan
-    # area between the two rims
-    c0 = gen_rim.mean(axis=0)
+    by_br = d_br <= 0.003
 
     def sector(uv):
         ang = np.mod(np.arctan2(uv[:, 1] - c0[1], uv[:, 0] - c0[0]), 2 * np.pi)
         return np.minimum((ang / (2 * np.pi) * 12).astype(int), 11)
 
-    sk = sector(bt.tri[:, :, :2].mean(axis=1))
-    st = sector(cen)
-    plan_a = 0.5 * h * h
-    out["rim_plan_outside_true"] = float(np.sum(in_meas & ~in_true)) * plan_a
-    out["rim_plan_inside_true"] = float(np.sum(in_true & ~in_meas)) * plan_a
-    out["sector_local"] = np.round(np.bincount(sk, weights=err, minlength=12) * 1e4, 2).tolist()
+    sk = sector(cen_k)
+    runs = []
+    for turn in np.radians(np.asarray(turns, float)):
+        # the true grid, turned by ``turn`` about c0 in the measurement's plane
+        ax = np.arange(-half, half, h)
+        A_, B_ = np.meshgrid(ax, ax, indexing="ij")
+        U = c0[0] + np.cos(turn) * A_ - np.sin(turn) * B_
+        V = c0[1] + np.sin(turn) * A_ + np.cos(turn) * B_
+        start = f.to_xyz(np.column_stack((U.ravel(), V.ravel(), np.full(U.size, top))))
+        down = np.tile(-f.n, (len(start), 1))
+
+        def cast(p):
+            r = rs.cast_rays(o3d.core.Tensor(np.hstack((p, down)).astype(np.float32)))
+            return r["t_hit"].numpy().astype(float)
+
+        t1 = cast(start)
+        W = np.where(np.isfinite(t1), top - t1, np.nan).reshape(U.shape)
+        # under a flap: past the first surface the ray leaves the body (second hit) into the
+        # cavity (the wound's open space inside the intact body) before its third hit
+        def fin(t):
+            return np.where(np.isfinite(t), t, 0.0)[:, None]
+
+        p1 = start + fin(t1) * down + 1e-5 * down
+        t2 = cast(p1)
+        p2 = p1 + fin(t2) * down + 1e-5 * down
+        t3 = cast(p2)
+        mid = p2 + 0.5 * fin(t3) * down
+        under = (np.isfinite(t1) & np.isfinite(t2) & np.isfinite(t3)
+                 & (g.intact_sdf(mid) < 0) & (g.sdf(mid) > 0)).reshape(U.shape)
+        P = np.stack((U, V, W), axis=-1)
+        a, b, cc, d = P[:-1, :-1], P[1:, :-1], P[:-1, 1:], P[1:, 1:]
+        ua, ub, uc, ud = under[:-1, :-1], under[1:, :-1], under[:-1, 1:], under[1:, 1:]
+        tris = np.concatenate([np.stack((a, b, d), axis=-2).reshape(-1, 3, 3),
+                               np.stack((a, d, cc), axis=-2).reshape(-1, 3, 3)])
+        flap = np.concatenate([(ua | ub | ud).ravel(), (ua | ud | uc).ravel()])
+        ok = np.all(np.isfinite(tris[:, :, 2]), axis=1)
+        tris, flap = tris[ok], flap[ok]
+        cen = tris[:, :, :2].mean(axis=1)
+        ta = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]),
+                                  axis=1)
+        in_meas = MplPath(m.rim_uv).contains_points(cen)
+        in_true = MplPath(gen_rim).contains_points(cen)
+        simplex = bt.delaunay.find_simplex(cen)
+        k = np.where(simplex >= 0, k_of[np.maximum(simplex, 0)], -1)
+        hit = k >= 0
+        t_k = np.bincount(k[hit], weights=ta[hit], minlength=nk)
+        mouth_k = np.bincount(k[hit], weights=(ta * flap)[hit], minlength=nk) > 0
+        mo = br & mouth_k
+        d_mo = cKDTree(cen_k[mo]).query(cen_k)[0] if mo.any() else np.full(nk, np.inf)
+        by_mo = d_mo <= 0.003
+        err = (bt.area - t_k) * s_
+        T_meas, T_gen_f = float(ta[in_meas].sum()), float(ta[in_true].sum())
+        st = sector(cen)
+        runs.append({
+            "recorded": float(np.sum(err[~by_br])),
+            "bridged_mouth": float(np.sum(err[by_mo])),
+            "bridged_wall": float(np.sum(err[by_br & ~by_mo])),
+            "footprint": float(t_k.sum() * s_) - T_meas,
+            "rim": T_meas - T_gen_f,
+            "rim_outside_true": float(ta[in_meas & ~in_true].sum()),
+            "rim_inside_true": float(ta[in_true & ~in_meas].sum()),
+            "truth_grid": T_gen_f - tr["bed_area"],
+            "bridged_mouth_area": float((bt.area * bt.gap * mo).sum() * s_),
+            "sector_local": np.bincount(sk, weights=err, minlength=12),
+            "sector_rim": (np.bincount(st, weights=ta * in_meas, minlength=12)
+                           - np.bincount(st, weights=ta * in_true, minlength=12))})
+        plan_a = 0.5 * h * h
+        runs[-1]["rim_plan_outside_true"] = float(np.sum(in_meas & ~in_true)) * plan_a
+        runs[-1]["rim_plan_inside_true"] = float(np.sum(in_true & ~in_meas)) * plan_a
+    out = {"run": run_dir.name, "bed_area": float(bt.area.sum() * s_) * 1e4,
+           "truth": tr["bed_area"] * 1e4,
+           "bridged": float((bt.area * bt.gap).sum() * s_) * 1e4,
+           "uncertainty": m.measures["bed_area"]["uncertainty"] * 1e4}
+    out["error"] = out["bed_area"] - out["truth"]
+    for key in runs[0]:
+        v = np.array([r[key] for r in runs]) * 1e4
+        if key.startswith("sector_"):
+            out[key] = np.round(v.mean(axis=0), 2).tolist()
+        else:
+            out[key] = float(v.mean())
+            if key in ("recorded", "bridged_mouth", "bridged_wall", "footprint", "rim",
+                       "truth_grid"):
+                out[key + "_spread"] = float(v.max() - v.min())
     out["sector_bridged"] = np.round(np.bincount(sk, weights=bt.area * bt.gap * s_,
                                                  minlength=12) * 1e4, 2).tolist()
-    out["sector_rim"] = np.round((np.bincount(st, weights=ta * in_meas, minlength=12)
-                                  - np.bincount(st, weights=ta * in_true, minlength=12))
-                                 * 1e4, 2).tolist()
-    out["error"] = out["bed_area"] - out["truth"]
-    return {key: (v * 1e4 if isinstance(v, float) else v) for key, v in out.items()}
+    return out
 
 
 def split_volume_error(run_dir: Path, scene_dir: Path) -> dict:
@@ -712,7 +730,7 @@ if __name__ == "__main__" and "--split" in sys.argv:
                       split_volume_error(OUT / f"{k}-s{sd}-{sn}-n{sd}",
                                          OUT / "scenes" / f"{k}-s{sd}").items()}))
 if __name__ == "__main__" and "--split-bed" in sys.argv:
-    # the bed area's error split by source: --split-bed RUN_NAME SCENE_NAME
+    # the bed area's error split by source (cm^2): --split-bed RUN_NAME SCENE_NAME
     rn, sn = sys.argv[sys.argv.index("--split-bed") + 1:][:2]
     print(json.dumps({key: (round(v, 3) if isinstance(v, float) else v) for key, v in
                       split_bed_area_error(OUT / rn, OUT / "scenes" / sn).items()}))

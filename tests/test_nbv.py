@@ -620,6 +620,7 @@ def test_a_view_predicted_to_see_nothing_is_not_taken():
     plan = plan_next_view(hyps(), np.zeros((0, 3)), Reach(not_own), inputs, cam,
                           PlannerConfig(min_visible=0))
     assert plan.via_sphere and plan.base_T_cam is not None
+    assert plan.counts["predicted_visible"] == 0   # the sphere pose's own N_v
     hs = hyps()
     plan = plan_next_view(hs, np.zeros((0, 3)), every, inputs, cam, PlannerConfig(min_visible=0))
     assert plan.chosen == 0 and plan.base_T_cam is not None  # the paper's rule takes it
@@ -629,4 +630,4 @@ def test_a_view_predicted_to_see_nothing_is_not_taken():
     s, nv, _ = score_poses(T, np.array([50.0]), cam=cam, **inputs)
     h.score, h.n_visible = float(s[0]), int(nv[0])
     plan = plan_next_view(hyps() + [h], np.zeros((0, 3)), every, inputs, cam)
-    assert h.n_visible == 50 and plan.chosen == 2
+    assert h.n_visible == 50 and plan.chosen == 2 and plan.counts["predicted_visible"] == 50

@@ -588,11 +588,10 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         recs.append(rec)
         positions.append(frame.base_T_cam[:3, 3].copy())
         n_pts = _points_in_volume(frame, res.voi)
-        predicted = plan.counts.get("predicted_gain") if k and plan is not None \
-            and "predicted_gain" in plan.counts \
-            else None if k == 0 or plan is None or plan.chosen < 0 or not res.cycles \
-            else int(res.cycles[-1].hypotheses[plan.chosen].n_visible) \
-            if plan.chosen < len(res.cycles[-1].hypotheses) else None
+        # what the planner expected of this view: the gain planner's predicted gain, or the
+        # N_v of the pose §5.6 chose (the hypothesis' or the sphere pose's standing in for it)
+        predicted = None if k == 0 or plan is None else \
+            plan.counts.get("predicted_gain", plan.counts.get("predicted_visible"))
         if n_pts < cfg.occlusion.min_view_points:
             # a view that returns little or nothing: kept and recorded, its pose counted as
             # visited, and the next view planned from what was known before it
@@ -928,9 +927,6 @@ def _plan_bed(bed, positions: np.ndarray, reach, guard: ViewGuard, known, cam: C
         plan.stop = "incomplete"
         plan.why = f"no reachable view clear of earlier recordings sees the unseen bed ({what})"
         return plan
-    # N_v of the view taken (a sphere-slice stand-in's is not kept)
-    plan.counts["predicted_gain"] = (None if plan.via_sphere
-                                     else int(hyps[plan.chosen].n_visible))
     plan.why = f"unseen bed ({what}): " + plan.why
     return plan
 

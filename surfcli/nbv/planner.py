@@ -44,8 +44,7 @@ class PlannerConfig:
     than this is not taken; the loop raises it from ``NbvConfig.min_gain_ratio``. With 0
     (the paper) a view predicted to see nothing is still taken for Eq. 1's distance and
     cluster-size terms alone: over the 30 runs of the wound phantoms at the defaults
-    (docs/nbv.md), 23 views came back empty and every one of them had been predicted to
-    see no deficient point."""
+    (docs/nbv.md, "Stopping"), 39 such views were taken and 20 of them came back empty."""
 
 
 @dataclass
@@ -150,6 +149,7 @@ def plan_next_view(hypotheses: list[Hypothesis], previous_positions: np.ndarray,
             continue
         if ok_all[i]:
             h.status = "chosen"
+            counts["predicted_visible"] = int(h.n_visible)
             return PlanResult(h.base_T_cam.copy(), i, False,
                               f"best reachable hypothesis ({h.source}, score {h.score:.1f}, "
                               f"{h.n_visible} deficient points visible)", tried, n_sphere,
@@ -163,17 +163,19 @@ def plan_next_view(hypotheses: list[Hypothesis], previous_positions: np.ndarray,
             continue
         s, nv, _ = score_poses(S, np.zeros(len(S)), cam=cam, config=score_config,
                                **score_inputs)
-        S, s = S[nv >= c.min_visible], s[nv >= c.min_visible]
+        keep = nv >= c.min_visible
+        S, s, nv = S[keep], s[keep], nv[keep]
         if len(S) == 0:
             h.status = f"unreachable ({reason_all[i]}), no nearby pose sees enough"
             continue
-        S = S[np.argsort(-s, kind="stable")]
-        s = np.sort(s)[::-1]
+        by = np.argsort(-s, kind="stable")
+        S, s, nv = S[by], s[by], nv[by]
         ok, _ = reach.check(S)
         if ok.any():
             j = int(np.argmax(ok))
             h.status = f"unreachable ({reason_all[i]}); replaced by a sphere pose"
             counts["sphere"] += 1
+            counts["predicted_visible"] = int(nv[j])
             return PlanResult(S[j].copy(), i, True,
                               f"hypothesis {i} ({h.source}) unreachable ({reason_all[i]}); "
                               f"best reachable of {len(S)} sphere-slice poses (score "

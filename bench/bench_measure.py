@@ -119,6 +119,18 @@ def _geometry(kind: str, seed: int, params: dict):
     return cls[1](p, np.random.default_rng(seed))
 
 
+def _rim_frame(sc, rim: np.ndarray):
+    """The rim's best-fit plane: ``(centre, normal away from the wound, the SVD's vt, the
+    wound mesh)``."""
+    c = rim.mean(axis=0)
+    _, _, vt = np.linalg.svd(rim - c, full_matrices=False)
+    n = vt[2]
+    wound = next(m for m in sc.meshes if m.role == "wound")
+    if np.mean((wound.vertices - c) @ n) > 0:
+        n = -n
+    return c, n, vt, wound
+
+
 def truth(scene_dir: Path, h: float = 0.0005, dw: float = 0.00025) -> dict:
     """Ground truth of a wound phantom in the scene frame (see the module docstring)."""
     from surfcli.measure import rim as rimlib
@@ -133,13 +145,7 @@ def truth(scene_dir: Path, h: float = 0.0005, dw: float = 0.00025) -> dict:
     out = {"perimeter": rimlib.closed_length(smooth),
            "opening_area_projected": gt["opening_area_m2"],
            "wound_area_all": gt["wound_area_m2"], "cavity_volume_all": gt["volume_m3"]}
-    # the frame: the rim's best-fit plane, normal away from the wound
-    c = rim.mean(axis=0)
-    _, _, vt = np.linalg.svd(rim - c, full_matrices=False)
-    n = vt[2]
-    wound = next(m for m in sc.meshes if m.role == "wound")
-    if np.mean((wound.vertices - c) @ n) > 0:
-        n = -n
+    c, n, vt, wound = _rim_frame(sc, rim)
     e1, e2 = vt[0], np.cross(n, vt[0])
     uv = np.column_stack(((rim - c) @ e1, (rim - c) @ e2))
     lo, hi = uv.min(axis=0) - 0.005, uv.max(axis=0) + 0.005
@@ -249,12 +255,7 @@ def bed_area_grid_orientations(scene_dir: Path, turns=(0, 15, 30, 45, 60, 75)) -
 
     sc = load_scene(scene_dir)
     rim = np.asarray(sc.polylines["wound_boundary"], float)
-    c = rim.mean(axis=0)
-    _, _, vt = np.linalg.svd(rim - c, full_matrices=False)
-    n = vt[2]
-    wound = next(m for m in sc.meshes if m.role == "wound")
-    if np.mean((wound.vertices - c) @ n) > 0:
-        n = -n
+    c, n, vt, wound = _rim_frame(sc, rim)
     x = np.array([1.0, 0.0, 0.0]) - n[0] * n
     x /= np.linalg.norm(x)
     y = np.cross(n, x)

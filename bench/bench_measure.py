@@ -619,9 +619,9 @@ def split_bed_area_error(run_dir: Path, scene_dir: Path, h: float = 0.00025,
         plan_a = 0.5 * h * h
         runs[-1]["rim_plan_outside_true"] = float(np.sum(in_meas & ~in_true)) * plan_a
         runs[-1]["rim_plan_inside_true"] = float(np.sum(in_true & ~in_meas)) * plan_a
-    out = {"run": run_dir.name, "bed_area": float(bt.area.sum() * s_) * 1e4,
+    out = {"run": run_dir.name, "bed_area": bt.area_m2 * 1e4,
            "truth": tr["bed_area"] * 1e4,
-           "bridged": float((bt.area * bt.gap).sum() * s_) * 1e4,
+           "bridged": bt.bridged_m2 * 1e4,
            "uncertainty": m.measures["bed_area"]["uncertainty"] * 1e4}
     out["error"] = out["bed_area"] - out["truth"]
     for key in runs[0]:

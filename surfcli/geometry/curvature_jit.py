@@ -18,8 +18,9 @@ def covariances(points: np.ndarray, neighbours: np.ndarray, threads: int | None 
                 k: int | None = None) -> np.ndarray:
     """(n, 3, 3) float64 covariance (divided by k) of each row's neighbourhood, the first
     ``k`` (all when None) of the row's ``neighbours``, computed in ``threads`` contiguous
-    parts of the rows (default two, fewer under ``SURFCLI_THREADS``: ``surfcli.cores``) (the loop releases the GIL). The columns are read in place, so a
-    neighbour list wider than ``k`` is not copied."""
+    parts of the rows (default two, fewer under ``SURFCLI_THREADS``: ``surfcli.cores``; the
+    loop releases the GIL). The columns are read in place, so a neighbour list wider than
+    ``k`` is not copied."""
     from concurrent.futures import ThreadPoolExecutor
 
     from surfcli import cores

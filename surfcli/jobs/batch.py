@@ -27,8 +27,9 @@ Jobs (``JOBS``):
 
 Parallelism comes from Dask: a task runs one stage at a time in one thread, so ``optimize``
 runs its agents in the task's process (``workers`` = 1) rather than a pool of its own, and the
-BLAS, OpenMP and numba thread pools of a worker and surfcli's own loops (Embree casts, ``surfcli.cores``) are capped (``thread_env``, and
-``jobs/threadcap.ThreadCap`` on workers this batch did not start), so N workers use N cores and do not oversubscribe them.
+BLAS, OpenMP and numba thread pools of a worker and surfcli's own loops (Embree casts,
+``surfcli.cores``) are capped (``thread_env``, and ``jobs/threadcap.ThreadCap`` on workers
+this batch did not start), so N workers use N cores and do not oversubscribe them.
 
 Retries: a task whose worker died (``KilledWorker``) is submitted again, up to ``retries``
 times; a task that failed by itself (bad input, no answer) is recorded as it failed, with

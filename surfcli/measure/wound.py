@@ -484,9 +484,8 @@ def measure_wound(points: np.ndarray, colors: np.ndarray | None = None, *,
     a_bed = area_factor(np.where(mask, top, S))   # tissue shares' weights
     a_skin = area_factor(S)
     bed_tris = _bed_triangles(uvh_k, grid, mask, region, A_plan, sigma_h, spacing)
-    bed_area, bed_gap = ((float(bed_tris.area.sum() * bed_tris.scale),
-                          float((bed_tris.area * bed_tris.gap).sum() * bed_tris.scale))
-                         if bed_tris is not None else (float("nan"), float("nan")))
+    bed_area, bed_gap = ((bed_tris.area_m2, bed_tris.bridged_m2) if bed_tris is not None
+                         else (float("nan"), float("nan")))
     A_poly = rimlib.polygon_area(rim_uv)
     opening_area = A_poly * float(a_skin[mask].mean())
     c3 = rim_xyz - rim_xyz.mean(axis=0)
@@ -766,6 +765,16 @@ class BedTriangles(NamedTuple):
     scale: float
     delaunay: object
     kept: np.ndarray
+
+    @property
+    def area_m2(self) -> float:
+        """The bed area: the triangles' areas, scaled to the rim's plan area."""
+        return float(self.area.sum() * self.scale)
+
+    @property
+    def bridged_m2(self) -> float:
+        """The part of it over unrecorded surface (``bridged_m2`` of measure.json)."""
+        return float((self.area * self.gap).sum() * self.scale)
 
 
 def _bed_triangles(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> BedTriangles | None:

@@ -227,9 +227,10 @@ def _grid_knn(p32: np.ndarray, k: int, threads: int | None = None):
     the distance from the point to the outside of the cells searched, see
     :func:`surfcli.rus.region_growing_jit.grid_knn_cells`); the other rows are searched
     again over the 125 cells around them, and what remains (isolated points) by
-    :func:`_exact_knn_rows`, ranked the same way. Two threads (fewer under ``SURFCLI_THREADS``, ``surfcli.cores``) share the cells (the compiled loop releases
-    the GIL); each row is computed by one thread alone, so the result does not depend on
-    their timing."""
+    :func:`_exact_knn_rows`, ranked the same way. Two threads (fewer under
+    ``SURFCLI_THREADS``, ``surfcli.cores``) share the cells (the compiled loop releases the
+    GIL); each row is computed by one thread alone, so the result does not depend on their
+    timing."""
     from concurrent.futures import ThreadPoolExecutor
 
     from surfcli import cores

@@ -189,6 +189,53 @@ def test_frame_written_by_an_earlier_version_still_reads():
     assert np.allclose(f.base_T_cam[:3, 3], [0.1, -0.2, 0.5])
 
 
+@pytest.mark.parametrize("array, version", [
+    (np.arange(12, dtype="<f4").reshape(3, 4), (1, 0)),
+    (np.asfortranarray(np.arange(24, dtype=">i8").reshape(2, 3, 4)), (1, 0)),
+    (np.float64(1e-4), (1, 0)),
+    (np.array(json.dumps({"schema": "surfcli/frame@1", "é": 1})), (3, 0)),
+    (np.zeros((0, 3), np.uint8), (2, 0)),
+    (np.ones(5, bool), (1, 0)),
+    (np.zeros(2, dtype=[("x", "<f4"), ("y", "<u2")]), (1, 0)),  # numpy's parser, locked
+])
+def test_npy_members_read_as_numpy_reads_them(array, version):
+    import io
+
+    from surfcli.runs.frames import _npy_array
+
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, np.asanyarray(array), version=version)
+    got = _npy_array(buf.getvalue())
+    want = np.load(io.BytesIO(buf.getvalue()))
+    assert got.dtype == want.dtype and got.shape == want.shape
+    assert got.flags.writeable and np.array_equal(got, want)
+    assert np.isfortran(got) == np.isfortran(want)
+    obj = io.BytesIO()
+    np.lib.format.write_array(obj, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError):  # object arrays: refused as np.load(allow_pickle=False)
+        _npy_array(obj.getvalue())
+    with pytest.raises(ValueError):  # a member that is not .npy
+        _npy_array(b"not an npy file at all")
+
+
+def test_frames_read_in_threads_build_no_ast(tmp_path, rng, monkeypatch):
+    """numpy parses .npy headers with ast.literal_eval, which two threads must not do at once
+    on CPython 3.11 (SystemError "AST constructor recursion depth mismatch"); the reader
+    threads of iter_frames parse them without it."""
+    import ast
+
+    from surfcli.registration.composite import iter_frames
+
+    files = [write_frame(tmp_path / f"f{i}.npz", _frame(rng)) for i in range(6)]
+    calls = []
+    real = ast.literal_eval
+    monkeypatch.setattr(ast, "literal_eval", lambda *a, **k: calls.append(1) or real(*a, **k))
+    frames = list(iter_frames(files, workers=2))
+    assert [f.index for f in frames] == [3] * 6 and calls == []
+    np.load(files[0])["K"]  # the spy sees numpy's own reader
+    assert calls
+
+
 def test_frame_points_back_project_a_known_pixel(rng):
     f = _frame(rng)
     f.depth_m[:] = 0

@@ -46,6 +46,10 @@ from __future__ import annotations
 import functools
 import io
 import json
+import math
+import re
+import struct
+import threading
 import zipfile
 import zlib
 from pathlib import Path
@@ -216,10 +220,10 @@ def read_frame(path: str | Path) -> Frame:
     if not path.is_file():
         raise InputError(f"{path}: no such frame file")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
+        with zipfile.ZipFile(path) as zf:
+            data = {n.removesuffix(".npy"): _npy_array(zf.read(n)) for n in zf.namelist()}
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, zlib.error, MemoryError,
-            KeyError, TypeError, NotImplementedError) as exc:
+            KeyError, TypeError, NotImplementedError, struct.error) as exc:
         # MemoryError: a shape its NPY header claims; NotImplementedError: a zip feature
         # (version, compression) that zipfile does not read
         raise InputError(f"{path}: not a readable NPZ frame (truncated or corrupt: "
@@ -232,6 +236,35 @@ def read_frame(path: str | Path) -> Frame:
         # arrays of the wrong kind where the format names a scalar, a string or a mapping
         raise InputError(f"{path}: malformed frame ({type(exc).__name__}: {exc})",
                          hint="re-capture it") from None
+
+
+# numpy's own header parser is ``ast.literal_eval``; CPython 3.11 keeps the AST constructor's
+# recursion counter per interpreter, not per thread, so two threads building AST objects at once
+# can fail with "SystemError: AST constructor recursion depth mismatch" (python/cpython#106905).
+# Frames are read in reader threads (``registration.composite.iter_frames``), so the headers
+# numpy writes are parsed here without ``ast``; any other header goes to numpy under a lock.
+_NPY_HEADER = re.compile(r"\{'descr': '(?P<descr>[<>|=][a-zA-Z]\d+)', "
+                         r"'fortran_order': (?P<fortran>True|False), "
+                         r"'shape': \((?P<shape>(?:\d+(?:, \d+)*,?)?)\), \}\s*")
+_AST_LOCK = threading.Lock()
+
+
+def _npy_array(raw: bytes) -> np.ndarray:
+    """The array of one ``.npy`` file's bytes (``allow_pickle=False``), without building
+    Python AST objects for the header numpy writes (comment above)."""
+    fp = io.BytesIO(raw)
+    major, _ = np.lib.format.read_magic(fp)  # ValueError: not an .npy
+    (size,) = struct.unpack("<H" if major == 1 else "<I", fp.read(2 if major == 1 else 4))
+    start = fp.tell()
+    m = _NPY_HEADER.fullmatch(raw[start:start + size].decode("utf8" if major >= 3
+                                                              else "latin1"))
+    if m is None:
+        with _AST_LOCK:
+            return np.load(io.BytesIO(raw), allow_pickle=False)
+    dtype = np.dtype(m["descr"])
+    shape = tuple(int(n) for n in m["shape"].split(",") if n.strip())
+    flat = np.frombuffer(raw, dtype=dtype, count=math.prod(shape), offset=start + size)
+    return flat.reshape(shape, order="F" if m["fortran"] == "True" else "C").copy(order="K")
 
 
 def _frame_from(path: Path, data: dict) -> Frame:

@@ -2,7 +2,11 @@
 against the same rows one after another in one process (``--workers 0``), the scheduling overhead of a task (noop rows),
 and the memory of a worker. Each batch is one run of the command as a user types it (a fresh
 process, imports and the cluster's start included); the load average is recorded because the
-machine is shared. ``BENCH_BATCH_ROWS`` (default 8) sets the number of scan rows."""
+machine is shared. ``BENCH_BATCH_ROWS`` (default 8) sets the number of scan rows;
+``BENCH_BATCH_REPS`` (default 3) the number of (one process, 2 workers) pairs, run one after
+the other (A B A B) so that a change of the machine's speed shows as a spread between the pairs'
+ratios instead of moving the one ratio (the value is the median pair's); a discarded one-row
+run warms the caches first."""
 
 from __future__ import annotations
 
@@ -64,16 +68,32 @@ def run() -> list[dict]:
         tag = "wound" if job == "scan-wound" else "rus"
         scans = _write(root / f"{tag}.csv", [{"id": f"{tag[0]}{s}", "job": job, "seed": s,
                                               "quick": "true", **extra} for s in range(n)])
+        # a discarded one-row run first: the first process after a change pays for cold
+        # caches (the page cache of the imports, numba's cache), which would count against
+        # the one process of the first pair only
+        _batch(_write(root / f"{tag}-warm.csv", [{"id": "w", "job": job, "seed": 0,
+                                                  "quick": "true", **extra}]),
+               root / f"{tag}-warm", "--workers", "0")
         l0 = load()
-        serial, s1 = _batch(scans, root / f"{tag}-serial", "--workers", "0")
-        par, s2 = _batch(scans, root / f"{tag}-par", "--workers", "2")
-        ok = s1["ok"] == s2["ok"] == n
-        ser_rows, par_rows = _rows(root / f"{tag}-serial"), _rows(root / f"{tag}-par")
+        pairs = []  # (serial wall, its summary, parallel wall, its summary), A B A B
+        for rep in range(int(os.environ.get("BENCH_BATCH_REPS", 3))):
+            serial, s1 = _batch(scans, root / f"{tag}-serial{rep}", "--workers", "0")
+            par, s2 = _batch(scans, root / f"{tag}-par{rep}", "--workers", "2")
+            pairs.append((serial, s1, par, s2))
+        ratios = [p / s for s, _, p, _ in pairs]
+        k = sorted(range(len(pairs)), key=lambda i: ratios[i])[len(pairs) // 2]
+        serial, s1, par, s2 = pairs[k]  # the median pair (of an even count the upper middle)
+        ok = all(a["ok"] == b["ok"] == n for _, a, _, b in pairs)
+        ser_rows, par_rows = _rows(root / f"{tag}-serial{k}"), _rows(root / f"{tag}-par{k}")
         task_s = sorted(float(r["seconds"]) for r in ser_rows)
         par_s = sorted(float(r["seconds"]) for r in par_rows)
         drop = ("seconds", "worker", "worker_rss_mb", "attempts")
-        same = [{k: v for k, v in r.items() if k not in drop} for r in par_rows] == \
-            [{k: v for k, v in r.items() if k not in drop} for r in ser_rows]
+        same = all([{k_: v for k_, v in r.items() if k_ not in drop}
+                    for r in _rows(root / f"{tag}-{mode}{i}")] ==
+                   [{k_: v for k_, v in r.items() if k_ not in drop} for r in ser_rows]
+                   for i in range(len(pairs)) for mode in ("serial", "par"))
+        spread = ", ".join(f"{r:.3f} ({p:.0f} s / {s:.0f} s)"
+                           for r, (s, _, p, _) in zip(ratios, pairs))
         name = "batch.scan_rows_2_workers_vs_serial" if tag == "wound" else \
             "batch.rus_scan_rows_2_workers_vs_serial"
         # the target is the quick RUS scan's (README); a wound row's work is a few seconds,
@@ -81,7 +101,10 @@ def run() -> list[dict]:
         out.append({"name": name, "value": round(par / serial, 3), "unit": "ratio",
                     "target": "<= 0.6" if tag == "rus" else "reported",
                     "note": f"{n} {job} --quick rows{' (max_views 1)' if extra else ''}, seeds "
-                            f"0-{n - 1}: 2 workers {par:.1f} s, one process {serial:.1f} s "
+                            f"0-{n - 1}: the median of {len(pairs)} (one process, 2 workers) "
+                            f"pairs run one after the other, each pair's ratio (2 workers / one "
+                            f"process): {spread}; the median pair: "
+                            f"2 workers {par:.1f} s, one process {serial:.1f} s "
                             f"(the whole command each); a row: median {task_s[n // 2]:.1f} s "
                             f"in one process, {par_s[n // 2]:.1f} s on a worker (two processes "
                             f"share the memory bus); the one process used "

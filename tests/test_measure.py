@@ -585,7 +585,8 @@ def test_bed_triangles_are_the_bed_area_and_its_bridged_part():
                                                                        rel=1e-12)
     assert q["value"] == pytest.approx(np.pi * a * a + 2 * np.pi * a * h, rel=0.02)
     tp = bt.tri[:, :, :2]
-    plan = 0.5 * np.abs(np.cross(tp[:, 1] - tp[:, 0], tp[:, 2] - tp[:, 0]))
+    u, v = tp[:, 1] - tp[:, 0], tp[:, 2] - tp[:, 0]
+    plan = 0.5 * np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
     assert float(plan.sum() * bt.scale) == pytest.approx(
         float(m.mask.sum()) * m.grid.px ** 2, rel=1e-9)
     assert np.allclose(bt.delaunay.points[bt.delaunay.simplices[bt.kept]], tp)

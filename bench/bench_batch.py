@@ -88,9 +88,11 @@ def run() -> list[dict]:
         task_s = sorted(float(r["seconds"]) for r in ser_rows)
         par_s = sorted(float(r["seconds"]) for r in par_rows)
         drop = ("seconds", "worker", "worker_rss_mb", "attempts")
-        same = all([{k_: v for k_, v in r.items() if k_ not in drop}
-                    for r in _rows(root / f"{tag}-{mode}{i}")] ==
-                   [{k_: v for k_, v in r.items() if k_ not in drop} for r in ser_rows]
+
+        def results(name: str) -> list[dict]:  # a batch's rows without timings and placement
+            return [{c: v for c, v in r.items() if c not in drop} for r in _rows(root / name)]
+
+        same = all(results(f"{tag}-{mode}{i}") == results(f"{tag}-serial0")
                    for i in range(len(pairs)) for mode in ("serial", "par"))
         spread = ", ".join(f"{r:.3f} ({p:.0f} s / {s:.0f} s)"
                            for r, (s, _, p, _) in zip(ratios, pairs))

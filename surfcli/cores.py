@@ -11,6 +11,7 @@ two cores (docs/batch.md).
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 
 ENV = "SURFCLI_THREADS"
 
@@ -36,3 +37,35 @@ def embree_threads() -> int:
     capped."""
     c = cap()
     return 0 if c is None else c
+
+
+@contextmanager
+def open3d_one_thread():
+    """``with open3d_one_thread(): ...``: Open3D's parallel loops (oneTBB) on one thread
+    inside, its previous limit restored after. Open3D's feature-matching RANSAC gives
+    different answers from one run to the next with more than one thread, whatever its
+    seed (isl-org/Open3D#7475: thread-local samples, an early cut-off that depends on
+    which thread finishes first); on one it is repeatable."""
+    import open3d as o3d
+
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)
+
+
+def cap_open3d() -> int | None:
+    """Open3D's thread limit set to ``SURFCLI_THREADS`` when it is set (``surfcli batch``'s
+    workers): oneTBB reads no environment variable, so the cap must be set in the process.
+    Returns the limit it replaced (for ``set_max_threads``), or None when nothing was set."""
+    c = cap()
+    if c is None:
+        return None
+    import open3d as o3d
+
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(c)
+    return previous
+

@@ -57,9 +57,30 @@ def test_the_worker_plugin_sets_the_cap(monkeypatch):
     monkeypatch.delenv(cores.ENV, raising=False)
     for v in THREAD_VARS:
         monkeypatch.delenv(v, raising=False)
+    import open3d as o3d
+
+    before = o3d.utility.get_max_threads()
     plugin = ThreadCap(1)
     plugin.setup()
     try:
         assert cores.cap() == 1
+        assert o3d.utility.get_max_threads() == 1     # oneTBB, which no variable reaches
     finally:
         plugin.teardown()
+    assert o3d.utility.get_max_threads() == before
+
+
+def test_open3d_runs_on_one_thread_inside_and_its_limit_comes_back():
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(2)
+    try:
+        with cores.open3d_one_thread():
+            assert o3d.utility.get_max_threads() == 1
+        assert o3d.utility.get_max_threads() == 2
+        with pytest.raises(ValueError):
+            with cores.open3d_one_thread():
+                raise ValueError("inside")
+        assert o3d.utility.get_max_threads() == 2
+    finally:
+        o3d.utility.set_max_threads(0)

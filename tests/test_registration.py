@@ -216,12 +216,15 @@ def _nbv_capture(path, kind, sensor, seed):
 def test_align_recovers_true_poses_within_the_targets(tmp_path, kind, sensor, t_max, r_max):
     """Issue 5's known answer: 5 mm / 2 deg per recording comes back within 0.5 mm and
     0.1 deg (phoxi-m) or 2 mm and 0.5 deg (d435i) of the true poses, compared relative to
-    the reference (registration.evaluation), at the camera centre and at the wound."""
+    the reference (registration.evaluation), at the camera centre and at the wound. The
+    recordings take every second pixel, as the NBV loop hands them to the alignment
+    (``NbvConfig.registration_stride``)."""
+    from surfcli.nbv.loop import NbvConfig
     from surfcli.registration.align import AlignConfig, align_recordings, capture_recordings
     from surfcli.registration.evaluation import relative_pose_errors
 
     cap, centre = _nbv_capture(tmp_path / "views", kind, sensor, seed=3)
-    recs = capture_recordings(cap)
+    recs = capture_recordings(cap, pixel_stride=NbvConfig.registration_stride)
     res = align_recordings(recs, AlignConfig(), trusted_prior=True)
     assert res.failed is None and res.pose_graph and not res.pruned
     assert all(e.ok for e in res.edges), [e.failed for e in res.edges]
@@ -232,6 +235,42 @@ def test_align_recovers_true_poses_within_the_targets(tmp_path, kind, sensor, t_
     assert e.translation_m.max() < t_max, e
     assert e.translation_at_point_m.max() < t_max, e
     assert e.rotation_deg.max() < r_max, e
+
+
+def test_align_cache_gives_the_uncached_answer_and_aligns_only_new_pairs(tmp_path):
+    """The NBV loop re-aligns every view after each new one through an ``AlignCache``:
+    aligning 3 recordings and then the 4 (the same cache) gives the bytes of the 4 aligned
+    without a cache, and the second call prepares only the new recording and aligns only
+    its pairs. A recording is known by its content: a copy is the same, a moved cloud or
+    another viewpoint is not."""
+    from surfcli.registration.align import (AlignCache, AlignConfig, Recording,
+                                            align_recordings, capture_recordings)
+    from surfcli.registration.synthetic import cluttered_scene, ring_poses, write_capture
+    from surfcli.runs.clouds import Cloud
+
+    cap = write_capture(tmp_path / "c", cluttered_scene(),
+                        ring_poses((0, 0, 0.05), 0.06, 0.35, 4), "d435i", 0.003,
+                        np.radians(1), seed=2, resolution="640x360")
+    recs = capture_recordings(cap, pixel_stride=8)
+    plain = align_recordings(recs, AlignConfig(), trusted_prior=True)
+    assert plain.failed is None and len(plain.edges) >= 4
+    cache = AlignCache()
+    first = align_recordings(recs[:3], AlignConfig(), trusted_prior=True, cache=cache)
+    assert cache.hits == 0
+    both = align_recordings(recs, AlignConfig(), trusted_prior=True, cache=cache)
+    assert cache.hits == 3 + len(first.edges)   # 3 prepared clouds, the first call's pairs
+    assert np.array_equal(both.ref_T_input, plain.ref_T_input)
+    assert [(e.source, e.target) for e in both.edges] == \
+        [(e.source, e.target) for e in plain.edges]
+    assert np.array_equal(both.cloud.points, plain.cloud.points)
+    r = recs[3]
+    same = Recording(r.name, Cloud(r.cloud.points.copy(), r.cloud.colors.copy()),
+                     r.W_T_input, r.viewpoint.copy())
+    moved = Recording(r.name, Cloud(r.cloud.points + [0.001, 0, 0], r.cloud.colors),
+                      r.W_T_input, r.viewpoint)
+    elsewhere = Recording(r.name, r.cloud, r.W_T_input, r.viewpoint + [0, 0, 0.01])
+    keys = [AlignCache.digest(x) for x in (r, same, moved, elsewhere)]
+    assert keys[0] == keys[1] and len(set(keys)) == 3
 
 
 def test_relative_pose_errors_ignore_the_reference_error():

@@ -20,6 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from surfcli.cores import open3d_one_thread
 from surfcli.errors import NoAnswerError, UnreachableError
 from surfcli.nbv import classification as cl
 from surfcli.nbv.detection import Detection, choose_wound, get_detector
@@ -410,6 +411,9 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         depth_scale = float(getattr(sensor, "depth_scale", None) or DEFAULT_DEPTH_SCALE)
     res = NbvResult([], [], None, None, np.zeros((0, 4, 4)), "", config=cfg.to_dict())
     recs: list[_Recording] = []
+    from surfcli.registration.align import AlignCache
+
+    align_cache = AlignCache()     # each view prepared, each pair aligned once (§5.3)
     positions: list[np.ndarray] = []
     bed_plans: list[str] = []          # why each view aimed at the unseen bed was taken
 
@@ -653,7 +657,7 @@ def run_nbv(rig, config: NbvConfig | None = None, sensor=None,
         t0 = time.perf_counter()
         align_info = None
         if sum(not r.empty for r in recs) >= 2:
-            align_info = _align(recs, cfg, res)
+            align_info = _align(recs, cfg, res, align_cache)
             say(f"view {k}: aligned ({align_info['status']})")
         sec["align"] = time.perf_counter() - t0
         # re-place the analysis cloud at the refined poses
@@ -831,8 +835,10 @@ def refine_in_voi(recs: list[_Recording], voi: OrientedBox, cfg: NbvConfig) -> d
         D = np.eye(4)
         fit = rmse = 0.0
         for w in (0.003, 0.001):
-            r_ = reg.registration_icp(S, T, w, D, reg.TransformationEstimationPointToPlane(),
-                                      reg.ICPConvergenceCriteria(max_iteration=30))
+            with open3d_one_thread():   # a parallel sum differs in its last bits per run
+                r_ = reg.registration_icp(S, T, w, D,
+                                          reg.TransformationEstimationPointToPlane(),
+                                          reg.ICPConvergenceCriteria(max_iteration=30))
             D, fit, rmse = np.asarray(r_.transformation), r_.fitness, r_.inlier_rmse
         if fit >= 0.5:
             recs[i].pose = D @ recs[i].pose
@@ -979,9 +985,11 @@ def _score_inputs(prev, f_pts, f_nrm, dplanes, f_weight: float = 1.0, known=None
             "dplane_sizes": np.array([len(p.edges) for p in dplanes], np.int64)}
 
 
-def _align(recs: list[_Recording], cfg: NbvConfig, res: NbvResult) -> dict:
+def _align(recs: list[_Recording], cfg: NbvConfig, res: NbvResult, cache=None) -> dict:
     """§5.3 through ``surfcli.registration``: pairwise for two recordings, pose graph from
-    three on (``align_recordings`` decides by the count). The reported poses are the prior;
+    three on (``align_recordings`` decides by the count). ``cache`` (an ``AlignCache`` the
+    loop keeps) prepares each recording and aligns each pair once: every cycle re-aligns
+    all views, and only the new view's pairs are new. The reported poses are the prior;
     a failed alignment keeps them (and is reported), and so does one that moves a camera
     farther from its reported pose than the arm's error allows
     (``NbvConfig.max_pose_disagreement_*``). Empty recordings are left out."""
@@ -1002,7 +1010,7 @@ def _align(recs: list[_Recording], cfg: NbvConfig, res: NbvResult) -> dict:
         T = r.reported
         rs.append(Recording(f"view_{i}", Cloud(pc @ T[:3, :3].T + T[:3, 3], f.color[v, u]),
                             T.copy(), T[:3, 3].copy(), f.base_T_cam_true))
-    a = align_recordings(rs, AlignConfig(), trusted_prior=True)
+    a = align_recordings(rs, AlignConfig(), trusted_prior=True, cache=cache)
     res.alignment = a
     if a.failed:
         return {"status": "failed", "reason": a.failed, "pose_graph": a.pose_graph}

@@ -171,13 +171,58 @@ def choose_pairs(prepared: list[PreparedCloud], config: AlignConfig,
                    _overlap(prepared[i], prepared[j], r)) >= config.min_overlap]
 
 
+class AlignCache:
+    """Prepared clouds and pair alignments kept between calls of ``align_recordings`` on a
+    growing set of recordings: the NBV loop (§5.3) re-aligns every view after each new
+    one, and a pair of unchanged recordings aligns to the same answer each time. A
+    recording is known by a digest of its name, cloud (points, colours, normals) and
+    viewpoint; a pair by both digests, its indices and the call's prior and graph flags.
+    A call with another configuration empties the cache. It holds the prepared clouds
+    (with their trees), so it lives as long as the loop that owns it."""
+
+    def __init__(self):
+        self._config: str | None = None
+        self._prepared: dict[bytes, PreparedCloud] = {}
+        self._pairs: dict[tuple, PairwiseResult] = {}
+        self.hits = 0
+
+    @staticmethod
+    def digest(r: Recording) -> bytes:
+        import hashlib
+
+        h = hashlib.blake2b(r.name.encode(), digest_size=16)
+        for a in (r.cloud.points, r.cloud.colors, r.cloud.normals, r.viewpoint):
+            h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+        return h.digest()
+
+    def use(self, config: AlignConfig) -> None:
+        key = repr(config_dict(config))
+        if key != self._config:
+            self._config, self._prepared, self._pairs = key, {}, {}
+
+    def _memo(self, table: dict, key, make: Callable[[], Any]):
+        if key in table:
+            self.hits += 1
+        else:
+            table[key] = make()
+        return table[key]
+
+    def prepared(self, key: bytes, make: Callable[[], PreparedCloud]) -> PreparedCloud:
+        return self._memo(self._prepared, key, make)
+
+    def pair(self, key: tuple, make: Callable[[], PairwiseResult]) -> PairwiseResult:
+        return self._memo(self._pairs, key, make)
+
+
 def align_recordings(recordings: list[Recording], config: AlignConfig | None = None,
                      trusted_prior: bool = False, reference: int = 0,
-                     on_step: Callable[[str], None] | None = None) -> AlignmentResult:
+                     on_step: Callable[[str], None] | None = None,
+                     cache: AlignCache | None = None) -> AlignmentResult:
     """Align recordings (Filko §5.3); see the module docstring.
 
     Returns the result also when the alignment failed (``failed`` says why, ``cloud`` is
     None), so the caller can write the report; ``raise_if_failed`` turns it into exit code 1.
+    ``cache`` keeps prepared clouds and pair alignments for the next call (``AlignCache``).
 
     Raises
     ------
@@ -191,16 +236,23 @@ def align_recordings(recordings: list[Recording], config: AlignConfig | None = N
     n = len(recordings)
     if n < 2:
         raise InputError(f"alignment needs at least two recordings, got {n}")
-    prepared = [prepare(r.cloud, config.features, r.viewpoint, r.name) for r in recordings]
+    cache = cache or AlignCache()
+    cache.use(config)
+    keys = [cache.digest(r) for r in recordings]
+    prepared = [cache.prepared(k, lambda r=r: prepare(r.cloud, config.features, r.viewpoint,
+                                                       r.name))
+                for k, r in zip(keys, recordings)]
     if on_step:
         on_step("prepared")
     pairs = choose_pairs(prepared, config, trusted_prior)
     use_graph = n >= 3
     edges = []
     for s, t in pairs:
-        edges.append(align_pair(prepared[s], prepared[t], config.pairwise,
-                                config.features.coarse_voxel_m, trusted_prior, s, t,
-                                with_information=use_graph))
+        edges.append(cache.pair(
+            (keys[s], keys[t], s, t, trusted_prior, use_graph),
+            lambda s=s, t=t: align_pair(prepared[s], prepared[t], config.pairwise,
+                                        config.features.coarse_voxel_m, trusted_prior, s, t,
+                                        with_information=use_graph)))
         if on_step:
             on_step(f"pair {s}-{t}")
     failed = None

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfcli.cores import open3d_one_thread
 from surfcli.errors import InputError
 from surfcli.runs.clouds import Cloud
 
@@ -223,7 +224,8 @@ def prepare(cloud: Cloud, config: FeatureConfig | None = None,
     plane_dropped = False
     if config.drop_support_plane and len(fine.points) >= 100:
         o3d.utility.random.seed(0)
-        _, inl = fine.segment_plane(config.support_plane_distance_m, 3, 200)
+        with open3d_one_thread():   # Open3D's plane RANSAC repeats only on one thread
+            _, inl = fine.segment_plane(config.support_plane_distance_m, 3, 200)
         if len(inl) > config.support_plane_share * len(fine.points) and \
                 len(fine.points) - len(inl) >= 100:
             keep = np.ones(len(fine.points), bool)

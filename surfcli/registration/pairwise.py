@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from surfcli.cores import open3d_one_thread
 from surfcli.geometry.transforms import rotation_angle
 from surfcli.registration.features import PreparedCloud
 from surfcli.registration.validity import (Check, ValidityConfig, centre_and_radius,
@@ -307,7 +308,9 @@ def _stage(name: str, r) -> StageResult:
 
 def ransac(source: PreparedCloud, target: PreparedCloud, config: PairwiseConfig,
            coarse_voxel_m: float):
-    """Open3D's feature-matching RANSAC on the coarse clouds (mutual FPFH matches)."""
+    """Open3D's feature-matching RANSAC on the coarse clouds (mutual FPFH matches), on one
+    thread: with more it returns a different answer on each run for one seed
+    (``cores.open3d_one_thread``)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -315,12 +318,14 @@ def ransac(source: PreparedCloud, target: PreparedCloud, config: PairwiseConfig,
     d = config.ransac_distance_voxels * coarse_voxel_m
     mutual = config.ransac_mutual_filter and min(len(source.coarse.points),
                                                  len(target.coarse.points)) >= 200
-    return reg.registration_ransac_based_on_feature_matching(
-        source.coarse, target.coarse, source.fpfh, target.fpfh, mutual, d,
-        reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(config.ransac_edge_length),
-         reg.CorrespondenceCheckerBasedOnDistance(d)],
-        reg.RANSACConvergenceCriteria(config.ransac_max_iterations, config.ransac_confidence))
+    with open3d_one_thread():
+        return reg.registration_ransac_based_on_feature_matching(
+            source.coarse, target.coarse, source.fpfh, target.fpfh, mutual, d,
+            reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(config.ransac_edge_length),
+             reg.CorrespondenceCheckerBasedOnDistance(d)],
+            reg.RANSACConvergenceCriteria(config.ransac_max_iterations,
+                                          config.ransac_confidence))
 
 
 def _medium(p: PreparedCloud, voxel: float):
@@ -564,9 +569,12 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
     _, hp, hn = cross_residual(fp, *_arrays(target.fine), T, config.fine_icp_distance_m,
                                tgt_tree=_tree(target, "fine"))
     cond, eig = conditioning(hp, hn)
-    info = np.asarray(o3d.pipelines.registration.get_information_matrix_from_point_clouds(
-        source.fine, target.fine, config.fine_icp_distance_m, T)) if with_information \
-        else np.zeros((6, 6))
+    info = np.zeros((6, 6))
+    if with_information:   # one thread: a parallel sum is not repeatable to the last bit
+        with open3d_one_thread():
+            info = np.asarray(o3d.pipelines.registration
+                              .get_information_matrix_from_point_clouds(
+                                  source.fine, target.fine, config.fine_icp_distance_m, T))
     f, fr, rmse, n = best["fitness_f"], best["fitness_r"], best["rmse"], best["n"]
     noise_limit = vc.noise_ratio * own + vc.noise_floor_m
     agreeing = len(best["origins"])

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from surfcli.cores import open3d_one_thread
 from surfcli.errors import NoAnswerError
 from surfcli.registration.pairwise import PairwiseResult
 
@@ -101,7 +102,9 @@ def optimize(n: int, edges: list[PairwiseResult], config: PoseGraphConfig | None
         max_correspondence_distance=config.max_correspondence_distance_m,
         edge_prune_threshold=config.edge_prune_threshold,
         preference_loop_closure=config.preference_loop_closure, reference_node=reference)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+    # one thread: the same graph gives the same poses to the last bit (cores.open3d_one_thread)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), \
+            open3d_one_thread():
         reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
                                 reg.GlobalOptimizationConvergenceCriteria(), option)
     kept = {(int(e.source_node_id), int(e.target_node_id)) for e in graph.edges}

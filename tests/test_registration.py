@@ -251,7 +251,7 @@ def test_align_cache_gives_the_uncached_answer_and_aligns_only_new_pairs(tmp_pat
     cap = write_capture(tmp_path / "c", cluttered_scene(),
                         ring_poses((0, 0, 0.05), 0.06, 0.35, 4), "d435i", 0.003,
                         np.radians(1), seed=2, resolution="640x360")
-    recs = capture_recordings(cap, pixel_stride=8)
+    recs = capture_recordings(cap, pixel_stride=4)
     plain = align_recordings(recs, AlignConfig(), trusted_prior=True)
     assert plain.failed is None and len(plain.edges) >= 4
     cache = AlignCache()

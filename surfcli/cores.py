@@ -39,6 +39,15 @@ def embree_threads() -> int:
     return 0 if c is None else c
 
 
+def set_open3d_threads(n: int) -> int:
+    """Open3D's thread limit (oneTBB) set to ``n`` (0: no limit); returns the one it had."""
+    import open3d as o3d
+
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(n)
+    return previous
+
+
 @contextmanager
 def open3d_one_thread():
     """``with open3d_one_thread(): ...``: Open3D's parallel loops (oneTBB) on one thread
@@ -46,26 +55,17 @@ def open3d_one_thread():
     different answers from one run to the next with more than one thread, whatever its
     seed (isl-org/Open3D#7475: thread-local samples, an early cut-off that depends on
     which thread finishes first); on one it is repeatable."""
-    import open3d as o3d
-
-    previous = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
+    previous = set_open3d_threads(1)
     try:
         yield
     finally:
-        o3d.utility.set_max_threads(previous)
+        set_open3d_threads(previous)
 
 
 def cap_open3d() -> int | None:
     """Open3D's thread limit set to ``SURFCLI_THREADS`` when it is set (``surfcli batch``'s
     workers): oneTBB reads no environment variable, so the cap must be set in the process.
-    Returns the limit it replaced (for ``set_max_threads``), or None when nothing was set."""
+    Returns the limit it replaced (for ``set_open3d_threads``), or None when nothing was
+    set."""
     c = cap()
-    if c is None:
-        return None
-    import open3d as o3d
-
-    previous = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(c)
-    return previous
-
+    return None if c is None else set_open3d_threads(c)

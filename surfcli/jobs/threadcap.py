@@ -41,7 +41,7 @@ class ThreadCap(WorkerPlugin):
             self._limits.restore_original_limits()
             self._limits = None
         if self._open3d is not None:
-            import open3d as o3d
+            from surfcli.cores import set_open3d_threads
 
-            o3d.utility.set_max_threads(self._open3d)
+            set_open3d_threads(self._open3d)
             self._open3d = None

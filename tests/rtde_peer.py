@@ -44,6 +44,7 @@ import random
 import re
 import socket
 import struct
+import threading
 import time
 from dataclasses import dataclass
 
@@ -64,6 +65,12 @@ TYPES = {
     "safety_status_bits": "UINT32", "robot_status_bits": "UINT32", "speed_scaling": "DOUBLE",
 }
 _FMT = {"DOUBLE": "d", "VECTOR6D": "6d", "INT32": "i", "UINT32": "I"}
+
+# A controller's data package is one snapshot. The peer's state is written by the script
+# thread (``_execute``, ``Motion``) and read field by field by the RTDE loop, so both hold
+# this lock: without it a package could carry the old pose with the new STOPPED state (the
+# watchdog then sees a program end 0.5 m short of its last pose).
+_SNAPSHOT = threading.Lock()
 
 
 class Shared:
@@ -191,8 +198,9 @@ def _serve_rtde(conn: socket.socket, st: Shared, period_s: float) -> None:
             _send(conn, PAUSE, struct.pack(">B", 1))
         if started and not st.stalled.value:
             vals = [1]
-            for n in names:
-                vals.extend(_value(n, st, t0))
+            with _SNAPSHOT:
+                for n in names:
+                    vals.extend(_value(n, st, t0))
             try:
                 _send(conn, DATA, struct.pack(fmt, *vals))
             except OSError:
@@ -227,9 +235,10 @@ def _execute(program: str, st: Shared, model_name: str | None, delay_s: float) -
     st.moves.value += 1
     kind, m = max(targets, key=lambda t: t[1].start())
     vals = [float(v) for v in m.group(1).split(",")]
-    st.runtime_state.value = 2  # PLAYING
-    for i in range(6):
-        st.speed[i] = 0.05 if i < 3 else 0.0
+    with _SNAPSHOT:
+        st.runtime_state.value = 2  # PLAYING
+        for i in range(6):
+            st.speed[i] = 0.05 if i < 3 else 0.0
     time.sleep(delay_s)
     if model_name is not None:
         from surfcli.robot.kinematics import fk, ik
@@ -249,11 +258,12 @@ def _execute(program: str, st: Shared, model_name: str | None, delay_s: float) -
             st.q[:] = vals
             T = fk(model, np.array(vals))[0]
             vals = list(T[:3, 3]) + list(Rotation.from_matrix(T[:3, :3]).as_rotvec())
-    if kind == "l" or model_name is not None:
-        st.pose[:] = vals[:6]
-    for i in range(6):
-        st.speed[i] = 0.0
-    st.runtime_state.value = 1  # STOPPED
+    with _SNAPSHOT:
+        if kind == "l" or model_name is not None:
+            st.pose[:] = vals[:6]
+        for i in range(6):
+            st.speed[i] = 0.0
+        st.runtime_state.value = 1  # STOPPED
 
 
 FAULTS = {"protective_stop": 1, "disconnect": 2, "stall": 3, "force": 4, "stuck": 5}
@@ -288,10 +298,8 @@ class Motion:
     """The arm moving through a program's movel/movej targets (``motion=True``)."""
 
     def __init__(self, st: Shared, model_name: str | None, period_s: float):
-        import threading
-
         self.st, self.model_name, self.period_s = st, model_name, period_s
-        self.lock = threading.Lock()
+        self.lock = _SNAPSHOT  # a package is never streamed half-way through an update
         self.segments: list = []
         self.t_start = 0.0
         self.index = -1
@@ -463,8 +471,6 @@ def _serve_script(srv: socket.socket, st: Shared, model_name: str | None,
 
 def _main(host: str, script_port: int, st: Shared, model_name: str | None, delay_s: float,
           period_s: float) -> None:
-    import threading
-
     if model_name is not None:  # imported before streaming: an import holds the GIL for a
         # second, which would stall the stream in the middle of the first move
         from scipy.spatial.transform import Rotation  # noqa: F401

@@ -120,6 +120,49 @@ def test_state_is_read_through_the_real_rtde_client(peer_module):
         st.close()
 
 
+def test_a_snapshot_never_mixes_two_packages():
+    """ur_rtde reads one field per call while packages arrive: a package landing between the
+    pose and the runtime state must not give the old pose with the new state (a program
+    seen to end 0.5 m short of its last pose)."""
+    from surfcli.rig.hardware.ur import URState
+
+    class Rx:  # package 1: the arm PLAYING at home; package 2: STOPPED 0.5 m away
+        def __init__(self):
+            self.package, self.reads = 1, 0
+
+        def isConnected(self):
+            return True
+
+        def getTimestamp(self):
+            return float(self.package)
+
+        def getActualTCPPose(self):
+            self.reads += 1
+            pose = [0.0] * 6 if self.package == 1 else [0.5, 0, 0, 0, 0, 0]
+            if self.reads == 1:
+                self.package = 2  # the next package arrives right after the first field
+            return pose
+
+        def getActualQ(self):
+            return [0.0] * 6
+
+        getActualTCPSpeed = getActualTCPForce = getActualQ
+
+        def getRobotMode(self):
+            return 7
+
+        def getSafetyMode(self):
+            return 1
+
+        def getRuntimeState(self):
+            return 2 if self.package == 1 else 1
+
+    st = object.__new__(URState)
+    st.host, st._rx, st._last_ts, st._last_change, st.last = "127.0.0.1", Rx(), None, 0.0, None
+    s = st.read()
+    assert s.timestamp == 2.0 and s.runtime_state == 1 and s.tcp_pose[0] == 0.5
+
+
 def test_protective_stop_is_a_safety_error(peer_module):
     from surfcli.rig.hardware.ur import URState
 

@@ -72,6 +72,7 @@ STALE_S = 1.0  # no new RTDE package for this long: the connection is lost (arm 
 # missing package, while a host that is briefly busy (a GC pause) is not.
 STALL_PERIODS, STALL_MIN_S = 8, 0.04
 POLL_S = 0.002  # the watchdog's polling period (the client buffers the latest package)
+SNAPSHOT_TRIES = 5  # reads of the RTDE fields until one package's timestamp brackets them
 START_TIMEOUT_S = 2.0  # a program not PLAYING by then never started
 SAMPLE_M = 0.01  # the TCP path between targets is checked every centimetre
 STILL_M_S, STILL_RAD_S = 0.005, 0.02
@@ -210,7 +211,17 @@ class URState:
         if not rx.isConnected():
             raise StreamFault("disconnected", f"lost the RTDE connection to the robot at "
                                               f"{self.host}:{RTDE_PORT}", hint=hint)
-        ts = float(rx.getTimestamp())
+        # ur_rtde reads one field per call while its receive thread writes whole packages:
+        # a snapshot counts only when the package's timestamp is the same before and after
+        # its fields were read (else the pose could be one package's and the runtime state
+        # the next one's)
+        for _ in range(SNAPSHOT_TRIES):
+            ts = float(rx.getTimestamp())
+            fields = (rx.getActualTCPPose(), rx.getActualQ(), rx.getActualTCPSpeed(),
+                      rx.getActualTCPForce(), rx.getRobotMode(), rx.getSafetyMode(),
+                      rx.getRuntimeState())
+            if float(rx.getTimestamp()) == ts:
+                break
         now = time.monotonic()
         if ts != self._last_ts:
             self._last_ts, self._last_change = ts, now
@@ -218,12 +229,11 @@ class URState:
             raise StreamFault("stalled", f"lost the RTDE connection to the robot at "
                                          f"{self.host}:{RTDE_PORT}: no new state for "
                                          f"{now - self._last_change:.2f} s", hint=hint)
-        s = URSnapshot(tcp_pose=np.asarray(rx.getActualTCPPose(), float),
-                       q=np.asarray(rx.getActualQ(), float),
-                       tcp_speed=np.asarray(rx.getActualTCPSpeed(), float),
-                       tcp_force=np.asarray(rx.getActualTCPForce(), float),
-                       robot_mode=int(rx.getRobotMode()), safety_mode=int(rx.getSafetyMode()),
-                       runtime_state=int(rx.getRuntimeState()), timestamp=ts)
+        pose, q, speed, force, robot_mode, safety_mode, runtime = fields
+        s = URSnapshot(tcp_pose=np.asarray(pose, float), q=np.asarray(q, float),
+                       tcp_speed=np.asarray(speed, float), tcp_force=np.asarray(force, float),
+                       robot_mode=int(robot_mode), safety_mode=int(safety_mode),
+                       runtime_state=int(runtime), timestamp=ts)
         if s.safety_mode not in (1, 2):
             name = SAFETY_MODES.get(s.safety_mode, str(s.safety_mode))
             raise StreamFault("safety_mode", f"the robot is in safety mode {name}: it stopped "

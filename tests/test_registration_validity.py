@@ -160,6 +160,49 @@ def test_icp_takes_open3ds_steps_and_recovers_a_known_motion():
     np.testing.assert_allclose(mine.transformation @ T, np.eye(4), atol=1e-6)
 
 
+def test_icp_in_a_cycle_ends_where_open3ds_steps_end_without_taking_them():
+    """Two noisy samples of one wavy surface, a 1 mm gate: near convergence one
+    correspondence flips in and out, the pose alternates for ever and Open3D's stop rule never
+    fires. pairwise._icp recognises the cycle and returns the state Open3D's last step lands
+    on (its phase depends on the step budget: 99, 100 and 101 tried), after a few queries."""
+    import open3d as o3d
+
+    from surfcli.registration.pairwise import _icp, _Trees
+
+    rng = np.random.default_rng(5)
+
+    def surface(n):
+        xy = rng.uniform(-0.1, 0.1, (n, 2))
+        z = 0.02 * np.sin(25 * xy[:, 0]) * np.cos(18 * xy[:, 1]) + rng.normal(0, 3e-4, n)
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([xy, z])))
+
+    tgt, src = surface(20000), surface(20000)
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    reg = o3d.pipelines.registration
+
+    class Counting:
+        def __init__(self, tree):
+            self.tree, self.queries = tree, 0
+
+        def query(self, *a, **k):
+            self.queries += 1
+            return self.tree.query(*a, **k)
+
+    for it in (99, 100, 101):
+        ref = reg.registration_icp(src, tgt, 0.001, np.eye(4),
+                                   reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(1e-7, 1e-7, it))
+        trees = _Trees()
+        pcd, pts, nrm, tree = trees._d.setdefault(id(tgt), (tgt, *trees.get(tgt)))
+        counting = Counting(tree)
+        trees._d[id(tgt)] = (pcd, pts, nrm, counting)
+        mine = _icp(src, tgt, 0.001, np.eye(4), it, 1e-7, trees)
+        np.testing.assert_allclose(mine.transformation, ref.transformation, atol=1e-12)
+        assert abs(mine.fitness - ref.fitness) < 1e-12
+        assert len(mine.correspondence_set) == len(ref.correspondence_set)
+        assert mine.iterations == it and counting.queries < 30
+
+
 def test_the_bunny_pair_lands_on_stanfords_published_alignment(cli, tmp_path):
     """PCL's bun0.pcd and bun4.pcd are Stanford's bun000 and bun045 scans, 397 and 5k points
     about 5 mm apart. Stanford's bun.conf gives bun045's alignment to bun000: translation

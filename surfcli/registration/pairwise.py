@@ -263,7 +263,10 @@ def _icp(source, target, distance: float, init: np.ndarray, iterations: int,
     match each source point to its nearest target point within ``distance``, take one
     Gauss-Newton step of ``sum ((T p - q) . n_q)^2``, and stop when fitness and RMSE both
     change by less than ``relative`` or after ``iterations`` steps (the same update and stop
-    rule, so the same poses: tests/test_registration_validity.py). The target's tree comes
+    rule, so the same poses: tests/test_registration_validity.py). When the states start to
+    repeat (``_cycle``) the state the last step would land on is returned without the steps:
+    on a wound-pressure PhoXi M capture 5 of 90 calls cycled on 160k points to the 100-step
+    limit, half of the alignment's time. The target's tree comes
     from ``trees``, built once per pair; a query of every source point with scipy's
     ``cKDTree`` took 13 ms where one Open3D iteration took 69 ms (12k-point milk-carton pair,
     10 mm gate, loaded 2-core machine); the whole pair against Open3D's ICP is timed in
@@ -282,6 +285,7 @@ def _icp(source, target, distance: float, init: np.ndarray, iterations: int,
         return P, ok, j[ok], len(ok) / max(len(P0), 1), float(np.sqrt(np.mean(d[ok] ** 2)))
 
     P, ok, j, fit, rmse = match(T)
+    seen = [(T, ok, j, fit, rmse)]  # the last few states, to recognise a cycle
     k = 0
     for k in range(1, iterations + 1):
         if len(ok) < 6 or N is None:
@@ -298,7 +302,33 @@ def _icp(source, target, distance: float, init: np.ndarray, iterations: int,
         P, ok, j, fit, rmse = match(T)
         if abs(prev[0] - fit) < relative and abs(prev[1] - rmse) < relative:
             break
+        period = _cycle(seen, T, ok, j)
+        if period:  # the states repeat: the one the remaining steps would end on is known
+            r = (iterations - k) % period
+            if r:
+                T, ok, j, fit, rmse = seen[r - period]
+            return IcpResult(T, fit, rmse, ok, iterations)
+        seen = (seen + [(T, ok, j, fit, rmse)])[-CYCLE_MAX:]
     return IcpResult(T, fit, rmse, ok, k)
+
+
+CYCLE_MAX = 4  # the longest cycle of ICP states looked for (2 and 3 seen on real pairs)
+
+
+def _cycle(seen: list, T: np.ndarray, ok: np.ndarray, j: np.ndarray) -> int:
+    """The period of a cycle the ICP has entered, or 0. Near convergence one correspondence
+    can flip in and out at the gate: the pose then alternates between two or three states for
+    ever (0.1 um, 1 urad apart), fitness changes by one point in 10^5 each step, and Open3D's
+    stop rule (fitness and RMSE changes below 1e-7) never fires, so all ``iterations`` steps
+    run. A state is its correspondences (the same source points matched to the same target
+    points) and its pose: when both equal those ``period`` steps back (the pose to 1e-12),
+    every later step repeats, so the state after all the steps is known without taking them."""
+    for period in range(1, len(seen) + 1):
+        T0, ok0, j0 = seen[-period][:3]
+        if len(ok0) == len(ok) and np.array_equal(ok0, ok) and np.array_equal(j0, j) and \
+                np.abs(T0 - T).max() < 1e-12:
+            return period
+    return 0
 
 
 def _stage(name: str, r) -> StageResult:

@@ -25,24 +25,13 @@ import numpy as np
 
 
 def _cases(d: Path):
-    from bench_registration import _nbv
+    from bench_registration import _nbv_recordings, _pair_300k
 
-    from surfcli.registration.align import Recording, capture_recordings
     from surfcli.registration.features import prepare
-    from surfcli.registration.synthetic import write_capture
 
-    sc, poses, _ = _nbv("wound-pressure", "phoxi-m", 4, 20.0)
-    cap = write_capture(d / "pressure", sc, poses, "phoxi-m", 0.005, np.radians(2), seed=3,
-                        first_exact=False)
-    pressure = capture_recordings(cap)
-    sc, poses, _ = _nbv("wound-venous", "phoxi-m", 4, 20.0)
-    cap = write_capture(d / "venous", sc, poses, "phoxi-m", 0.005, np.radians(2), seed=3,
-                        first_exact=False)
-    recs = capture_recordings(cap)
-    rng = np.random.default_rng(0)
-    two = [Recording(r.name, r.cloud.select(rng.choice(len(r.cloud), 300_000, False)),
-                     r.W_T_input, r.viewpoint, r.true_T_input) for r in recs[:2]]
-    pair = [prepare(r.cloud, None, r.viewpoint) for r in two]
+    pressure, _ = _nbv_recordings(d, "wound-pressure", "phoxi-m", 3, 20.0)
+    venous, _ = _nbv_recordings(d, "wound-venous", "phoxi-m", 3, 20.0)
+    pair = [prepare(r.cloud, None, r.viewpoint) for r in _pair_300k(venous)]
     return pressure, pair
 
 

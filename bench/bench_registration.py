@@ -40,8 +40,30 @@ def _nbv(kind: str, sensor: str, n: int = 4, tilt_deg: float = 20.0):
     return scene, nbv_poses(c, nrm, 0.65 if sensor == "phoxi-m" else 0.35, tilt_deg, n), c
 
 
+def _nbv_recordings(d: Path, kind: str, sensor: str, seed: int, tilt_deg: float):
+    """The recordings of a 4-view NBV-like capture of ``kind`` (5 mm / 2 deg reported-pose
+    error, written under ``d``), and the point its views aim at."""
+    from surfcli.registration.align import capture_recordings
+    from surfcli.registration.synthetic import write_capture
+
+    sc, poses, centre = _nbv(kind, sensor, 4, tilt_deg)
+    cap = write_capture(d / f"nbv-{kind}-{sensor}-{seed}-{tilt_deg:g}", sc, poses, sensor,
+                        0.005, np.radians(2), seed=seed, first_exact=False)
+    return capture_recordings(cap), centre
+
+
+def _pair_300k(recs) -> list:
+    """The first two recordings thinned to 300,000 points each (seeded): the pairwise speed
+    row's pair."""
+    from surfcli.registration.align import Recording
+
+    rng = np.random.default_rng(0)
+    return [Recording(r.name, r.cloud.select(rng.choice(len(r.cloud), 300_000, False)),
+                      r.W_T_input, r.viewpoint, r.true_T_input) for r in recs[:2]]
+
+
 def run() -> list[dict]:
-    from surfcli.registration.align import (AlignConfig, Recording, align_recordings,
+    from surfcli.registration.align import (AlignConfig, align_recordings,
                                             capture_recordings)
     from surfcli.registration.composite import CompositeConfig, compose_capture
     from surfcli.registration.features import prepare
@@ -86,10 +108,7 @@ def run() -> list[dict]:
             [("wound-venous", "phoxi-m", 3, 30.0), ("leg", "d435i", 3, 20.0),
              ("leg", "d435i", 5, 30.0), ("wound-venous", "d435i", 3, 20.0)]
         for kind, sensor, seed, tilt in cases:
-            sc, poses, centre = _nbv(kind, sensor, 4, tilt)
-            cap = write_capture(d / f"nbv-{kind}-{sensor}-{seed}-{tilt:g}", sc, poses, sensor,
-                                0.005, np.radians(2), seed=seed, first_exact=False)
-            recs = capture_recordings(cap)
+            recs, centre = _nbv_recordings(d, kind, sensor, seed, tilt)
             res = align_recordings(recs, AlignConfig(), trusted_prior=True)
             e = relative_pose_errors(res.ref_T_input, [r.true_T_input for r in recs], 0,
                                      centre)
@@ -118,11 +137,7 @@ def run() -> list[dict]:
                      "note": f"rotation {e.rotation_deg.max():.3f} deg; at the centre "
                              f"{1000 * e.translation_at_point_m.max():.2f} mm"})
         # -- pairwise speed: two 300k-point recordings -----------------------------------
-        cap = d / "nbv-wound-venous-phoxi-m-3-20"
-        recs = capture_recordings(cap)
-        rng = np.random.default_rng(0)
-        two = [Recording(r.name, r.cloud.select(rng.choice(len(r.cloud), 300_000, False)),
-                         r.W_T_input, r.viewpoint, r.true_T_input) for r in recs[:2]]
+        two = _pair_300k(capture_recordings(d / "nbv-wound-venous-phoxi-m-3-20"))
         prep_s = _median_s(lambda: [prepare(r.cloud, None, r.viewpoint) for r in two])
         p = [prepare(r.cloud, None, r.viewpoint) for r in two]
         pair_s = _median_s(lambda: align_pair(p[1], p[0], None, 0.02, True))

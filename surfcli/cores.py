@@ -69,3 +69,12 @@ def cap_open3d() -> int | None:
     set."""
     c = cap()
     return None if c is None else set_open3d_threads(c)
+
+
+def scipy_workers() -> int:
+    """scipy's ``workers`` for ``cKDTree`` queries: -1 (a thread per core, scipy's own
+    choice) unless capped. Each query with ``workers=-1`` starts ``os.cpu_count()`` threads,
+    so in ``surfcli batch``'s one-thread workers every kNN query of every row ran on two
+    threads on two cores shared with the other worker."""
+    c = cap()
+    return -1 if c is None else c

@@ -24,6 +24,31 @@ def test_the_cap_is_a_positive_integer_or_none(monkeypatch, raw, cap):
     assert cores.cap() == cap
     assert cores.threads(2) == (2 if cap is None else min(2, cap))
     assert cores.embree_threads() == (0 if cap is None else cap)
+    assert cores.scipy_workers() == (-1 if cap is None else cap)
+
+
+def test_capped_kdtree_queries_start_no_threads(monkeypatch):
+    """scipy runs a ``cKDTree`` query with ``workers`` > 1 on Python threads; under a cap of
+    one (a batch worker) the queries surfcli makes start none, with the same answer."""
+    import threading
+
+    from surfcli.registration.validity import own_residual
+
+    rng = np.random.default_rng(2)
+    p = np.column_stack([rng.random((20000, 2)), np.zeros(20000)])
+    n = np.tile([0.0, 0.0, 1.0], (len(p), 1))
+    started = []
+    start = threading.Thread.start
+    monkeypatch.setattr(threading.Thread, "start",
+                        lambda self: (started.append(self), start(self))[1])
+    monkeypatch.setenv(cores.ENV, "1")
+    capped = own_residual(p, n)
+    assert started == []
+    monkeypatch.delenv(cores.ENV)
+    free = own_residual(p, n)
+    if (__import__("os").cpu_count() or 1) > 1:
+        assert len(started) > 0
+    assert capped == free == 0.0
 
 
 def test_embree_casts_take_the_cap_unless_told(monkeypatch):

@@ -27,6 +27,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.errors import InputError
 from surfcli.geometry.sampling import sample_mesh_uniform, triangle_areas
 
@@ -437,12 +438,13 @@ def evaluate_cloud(points: np.ndarray, target: Mesh, others: Sequence[Mesh] = ()
     tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
     need = cfg.density_requirement()
     k = min(need, len(points))
-    d, _ = tree.query(gt_points, k=k, distance_upper_bound=cfg.density_radius_m, workers=-1)
+    d, _ = tree.query(gt_points, k=k, distance_upper_bound=cfg.density_radius_m,
+                      workers=cores.scipy_workers())
     d = d.reshape(len(gt_points), k)
     gt_dist = d[:, 0].copy()
     far = ~np.isfinite(gt_dist)
     if far.any():
-        gt_dist[far], _ = tree.query(gt_points[far], k=1, workers=-1)
+        gt_dist[far], _ = tree.query(gt_points[far], k=1, workers=cores.scipy_workers())
     dense = np.isfinite(d[:, -1]) if len(points) >= need \
         else np.zeros(len(gt_points), bool)
     return EvalResult(points=points, distances=dist, n_input=n_input, n_cropped=n_cropped,

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.errors import InputError
 
 DEFAULT_RADIUS_FACTOR = 4.0
@@ -79,7 +80,7 @@ class AlphaShape:
         # Delaunay.find_simplex and matplotlib's trapezoid map are exact but 10-100x slower
         # here (seconds for a 300k composite).
         d, _ = cKDTree(self.points).query(query, k=1, distance_upper_bound=self.radius,
-                                          workers=-1)
+                                          workers=cores.scipy_workers())
         near = np.flatnonzero(np.isfinite(d))
         if len(near) == 0:
             return inside
@@ -100,7 +101,7 @@ def _in_nearest_triangles(tri: np.ndarray, ctree, q: np.ndarray, k: int) -> np.n
     """(n,) bool: whether each (n, 2) point lies in one of the ``k`` triangles of ``tri``
     ((m, 3, 2)) with the nearest centroids (barycentric test, vectorised)."""
     k = min(k, len(tri))
-    _, cand = ctree.query(q, k=k, workers=-1)
+    _, cand = ctree.query(q, k=k, workers=cores.scipy_workers())
     cand = np.asarray(cand).reshape(len(q), k)
     a, b, c = tri[cand, 0], tri[cand, 1], tri[cand, 2]  # (n, k, 2)
     v0, v1, v2 = c - a, b - a, q[:, None, :] - a
@@ -197,7 +198,7 @@ def median_spacing(points2d: np.ndarray, max_samples: int = 20_000, seed: int = 
                                                         replace=False)]
     else:
         q = points2d
-    d, _ = tree.query(q, k=2, workers=-1)
+    d, _ = tree.query(q, k=2, workers=cores.scipy_workers())
     d = d[:, 1]
     d = d[d > 0]
     return float(np.median(d)) if d.size else 0.0

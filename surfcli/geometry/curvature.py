@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from surfcli import cores
+
 
 def surface_variation(points: np.ndarray, neighbours: np.ndarray,
                       compiled: bool = True, k: int | None = None) -> np.ndarray:
@@ -87,5 +89,5 @@ def curvature_knn(points: np.ndarray, k: int = 50) -> np.ndarray:
     k = max(1, min(int(k), len(points)))
     if len(points) == 0:
         return np.zeros(0)
-    _, idx = cKDTree(points).query(points, k=k, workers=-1)
+    _, idx = cKDTree(points).query(points, k=k, workers=cores.scipy_workers())
     return surface_variation(points, idx.reshape(len(points), -1))

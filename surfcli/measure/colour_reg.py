@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfcli import cores
+
 
 @dataclass
 class View:
@@ -184,7 +186,8 @@ def recolour(points: np.ndarray, colors: np.ndarray, views: list[View],
     if not P:
         return out
     fused = fuse_points(np.concatenate(P), np.concatenate(C), voxel)
-    d, j = cKDTree(fused.points).query(points, distance_upper_bound=0.5 * voxel, workers=-1)
+    d, j = cKDTree(fused.points).query(points, distance_upper_bound=0.5 * voxel,
+                                       workers=cores.scipy_workers())
     ok = np.isfinite(d)
     out[ok] = fused.colors[j[ok]]
     return out

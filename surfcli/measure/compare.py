@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from surfcli import cores
+
 
 def skin_and_bed(points: np.ndarray, rim: np.ndarray, frame: dict, inner: float, outer: float):
     """Masks (n,) of the periwound skin (inner..outer outside the rim, in the plane) and
@@ -26,7 +28,7 @@ def skin_and_bed(points: np.ndarray, rim: np.ndarray, frame: dict, inner: float,
     uv = np.column_stack(((points - o) @ e1, (points - o) @ e2))
     ruv = np.column_stack(((rim - o) @ e1, (rim - o) @ e2))
     inside = MplPath(ruv).contains_points(uv)
-    d, _ = cKDTree(ruv).query(uv, distance_upper_bound=outer + 1e-3, workers=-1)
+    d, _ = cKDTree(ruv).query(uv, distance_upper_bound=outer + 1e-3, workers=cores.scipy_workers())
     return (~inside) & (d >= inner) & (d <= outer), inside
 
 

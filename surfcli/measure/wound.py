@@ -33,6 +33,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.errors import NoAnswerError
 from surfcli.nbv.detection import ColorDetectorConfig
 from surfcli.nbv.unknown_space import UnseenConfig
@@ -276,7 +277,7 @@ def wound_bed(points: np.ndarray, colors: np.ndarray | None = None, *,
         wpts = points[patch]
         skin_idx = np.flatnonzero(~flag)
         d, _ = cKDTree(wpts).query(points[skin_idx], distance_upper_bound=outer + 1e-3,
-                                   workers=-1)
+                                   workers=cores.scipy_workers())
         ring_pts = points[skin_idx[(d >= inner) & (d <= outer)]]
         if len(ring_pts) < 50:
             ring_pts = _ring_above(points[skin_idx], wpts, inner, outer)
@@ -285,7 +286,8 @@ def wound_bed(points: np.ndarray, colors: np.ndarray | None = None, *,
         # orients the skin normal); the ring is outside the rim in that plane
         from matplotlib.path import Path as MplPath
 
-        d, _ = cKDTree(rim).query(points, distance_upper_bound=outer + 1e-3, workers=-1)
+        d, _ = cKDTree(rim).query(points, distance_upper_bound=outer + 1e-3,
+                                  workers=cores.scipy_workers())
         rc = rim.mean(axis=0)
         _, _, rvt = np.linalg.svd(rim - rc, full_matrices=False)
         near = np.flatnonzero(d <= outer)
@@ -726,7 +728,7 @@ def _ring_above(skin: np.ndarray, wpts: np.ndarray, inner: float, outer: float) 
     n = vt[2]
     w2 = (wpts - c) @ vt[:2].T
     s2 = (skin - c) @ vt[:2].T
-    d, _ = cKDTree(w2).query(s2, distance_upper_bound=outer + 1e-3, workers=-1)
+    d, _ = cKDTree(w2).query(s2, distance_upper_bound=outer + 1e-3, workers=cores.scipy_workers())
     hs = (skin - c) @ n
     for sign in (1.0, -1.0):   # the skin lies above the bed: try both sides of the plane
         sel = (d >= inner) & (d <= outer) & (sign * hs > 0.002)
@@ -839,7 +841,7 @@ def _bed_triangles(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> BedTria
     # the floor below it, partly along the recorded lip) that of 12 points of the
     # barycentric lattice of step 1/4 on it
     tree = cKDTree(uvh)
-    d, _ = tree.query(t.mean(axis=1), workers=-1)
+    d, _ = tree.query(t.mean(axis=1), workers=cores.scipy_workers())
     gap = (d > 2 * spacing).astype(float)
     edge = np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2).max(axis=1)
     long = edge > 2 * spacing
@@ -848,7 +850,7 @@ def _bed_triangles(uvh, grid, mask, region, A_plan, sigma_h, spacing) -> BedTria
         W = np.array([(i / 4, j / 4, 1 - (i + j) / 4) for i, j in ij
                       if max(i, j, 4 - i - j) < 4])                  # the 12 non-vertices
         S = np.einsum("wk,nkd->nwd", W, t[long])
-        ds, _ = tree.query(S.reshape(-1, 3), workers=-1)
+        ds, _ = tree.query(S.reshape(-1, 3), workers=cores.scipy_workers())
         gap[long] = np.mean(ds.reshape(len(S), -1) > 2 * spacing, axis=1)
     return BedTriangles(t, area, gap, float(scale), dl, kept)
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.nbv._blas import one_blas_thread
 
 CORE, OUTLIER, FRONTIER, EDGE = 0, 1, 2, 3
@@ -419,7 +420,7 @@ def classify_points(state: PointClasses, new_points: np.ndarray, new_in_voi: np.
         if k > len(state.points):
             state.label[P] = OUTLIER
         else:
-            d, _ = tree.query(state.points[P], k=k, workers=-1,
+            d, _ = tree.query(state.points[P], k=k, workers=cores.scipy_workers(),
                               distance_upper_bound=np.nextafter(cfg.radius_m, np.inf))
             d = d.reshape(len(P), k)
             state.label[P] = np.where(np.isfinite(d[:, -1]), CORE, OUTLIER)
@@ -439,6 +440,7 @@ def _frontier(state: PointClasses, tree, radius_m: float) -> np.ndarray:
     if len(out) == 0 or len(core) == 0:
         return front
     d, _ = cKDTree(state.points[out]).query(state.points[core], k=1,
-                                             distance_upper_bound=radius_m, workers=-1)
+                                             distance_upper_bound=radius_m,
+                                             workers=cores.scipy_workers())
     front[core[np.isfinite(d)]] = True
     return front

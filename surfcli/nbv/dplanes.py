@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.nbv.hypotheses import Hypothesis, kmeans, n_clusters, points_near
 from surfcli.nbv.voi import camera_looking_along
 
@@ -224,7 +225,7 @@ def update_overlap(plane: DPlane, tree, radius_m: float) -> None:
     q = plane.edges[todo]
     # a DPlane has tens to hundreds of edge points: one thread (a pool per call costs more)
     d, _ = tree.query(q, k=1, distance_upper_bound=radius_m,
-                      workers=-1 if len(q) > 20_000 else 1)
+                      workers=cores.scipy_workers() if len(q) > 20_000 else 1)
     idx = np.flatnonzero(todo)
     plane.overlap_flag[idx[np.isfinite(d)]] = True
 

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfcli import cores
+
 
 @dataclass
 class NbvEvalConfig:
@@ -225,9 +227,9 @@ def evaluate_nbv(res, scene, base_T_scene: np.ndarray, reach_check, sensor, dist
     d = ev.distances
     G, N = wound_samples(scene, cfg.gt_samples)
     cnt = cKDTree(raw).query_ball_point(G, cfg.density_radius_m, return_length=True,
-                                        workers=-1)
+                                        workers=cores.scipy_workers())
     dense = cnt >= min_neighbours
-    dn, _ = cKDTree(fin).query(G, k=1, workers=-1)
+    dn, _ = cKDTree(fin).query(G, k=1, workers=cores.scipy_workers())
     near = dn < cfg.near_tau_m
     if reachable is None:
         reachable = reachable_visible(scene, G, N, reach_check, base_T_scene, sensor,

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from surfcli import cores
 from surfcli.geometry.curvature import least_axes
 from surfcli.nbv._blas import one_blas_thread
 from surfcli.nbv.voi import camera_looking_along
@@ -277,12 +278,12 @@ def estimate_normals(points: np.ndarray, query: np.ndarray, viewpoints: np.ndarr
         else None
     while len(todo):
         if crop is None or crop > 0.05:
-            _, j = cKDTree(points).query(query[todo], k=k, workers=-1)
+            _, j = cKDTree(points).query(query[todo], k=k, workers=cores.scipy_workers())
             idx[todo] = j.reshape(-1, k)
             break
         sel = points_near(points, query[todo], crop)
         if len(sel) >= k:
-            d, j = cKDTree(points[sel]).query(query[todo], k=k, workers=-1,
+            d, j = cKDTree(points[sel]).query(query[todo], k=k, workers=cores.scipy_workers(),
                                               distance_upper_bound=crop)
             d, j = d.reshape(-1, k), j.reshape(-1, k)
             ok = np.isfinite(d[:, -1])

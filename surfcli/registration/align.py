@@ -25,6 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.errors import InputError, NoAnswerError
 from surfcli.registration.features import FeatureConfig, PreparedCloud, prepare
 from surfcli.registration.pairwise import (PairwiseConfig, PairwiseResult, align_pair,
@@ -153,7 +154,7 @@ def _overlap(a: PreparedCloud, b: PreparedCloud, radius: float) -> float:
     from scipy.spatial import cKDTree
 
     pa, pb = np.asarray(a.coarse.points), np.asarray(b.coarse.points)
-    d, _ = cKDTree(pb).query(pa, distance_upper_bound=radius, workers=-1)
+    d, _ = cKDTree(pb).query(pa, distance_upper_bound=radius, workers=cores.scipy_workers())
     return float(np.mean(np.isfinite(d)))
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.cores import open3d_one_thread
 from surfcli.errors import InputError
 from surfcli.runs.clouds import Cloud
@@ -167,7 +168,7 @@ def _ordered_sample(cloud: Cloud, config: FeatureConfig, viewpoint, sample: int 
     if len(P) < 10:
         return None
     probe = np.linspace(0, len(P) - 1, min(sample, len(P))).astype(int)
-    d, _ = cKDTree(P).query(P[probe], k=2, workers=-1)
+    d, _ = cKDTree(P).query(P[probe], k=2, workers=cores.scipy_workers())
     s = float(np.median(d[:, 1]))
     k = 1 if s <= 0 else max(1, int(np.ceil((config.fine_voxel_m / s) ** 2 / 3.0)))
     idx = np.arange(0, len(P), k)
@@ -187,7 +188,7 @@ def _drop_near(pcd, kept_fine, radius: float):
 
     p = np.asarray(pcd.points)
     d, _ = cKDTree(np.asarray(kept_fine.points)).query(p, distance_upper_bound=radius / 4,
-                                                       workers=-1)
+                                                       workers=cores.scipy_workers())
     return pcd.select_by_index(np.flatnonzero(np.isfinite(d)))
 
 

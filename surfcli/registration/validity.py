@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.geometry.transforms import rotation_angle
 
 
@@ -115,7 +116,7 @@ def own_residual(points: np.ndarray, normals: np.ndarray, tree=None) -> float:
 
     if len(points) < 2:
         return float("nan")
-    _, j = (tree or cKDTree(points)).query(points, k=2, workers=-1)
+    _, j = (tree or cKDTree(points)).query(points, k=2, workers=cores.scipy_workers())
     j = j[:, 1]
     return float(np.median(np.abs(np.einsum("ij,ij->i", points - points[j], normals[j]))))
 
@@ -131,7 +132,7 @@ def cross_residual(src_points: np.ndarray, tgt_points: np.ndarray, tgt_normals: 
 
     p = src_points @ T[:3, :3].T + T[:3, 3]
     d, j = (tgt_tree or cKDTree(tgt_points)).query(p, distance_upper_bound=distance,
-                                                   workers=-1)
+                                                   workers=cores.scipy_workers())
     ok = np.isfinite(d)
     if not ok.any():
         return float("nan"), p[:0], tgt_normals[:0]

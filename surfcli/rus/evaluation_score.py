@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.errors import InputError
 from surfcli.geometry.alpha_shape import (AlphaShape, alpha_shape, apply_projection,
                                           check_not_degenerate, convex_hull,
@@ -275,7 +276,7 @@ def statistical_outliers(points: np.ndarray, k: int = 50, std_ratio: float = 0.7
     if points.ndim == 2 and points.shape[1] == 3:
         d = knn_distances(points, points[query], k + 1, tree)
     else:
-        d = tree.query(points[query], k=k + 1, workers=-1)[0]
+        d = tree.query(points[query], k=k + 1, workers=cores.scipy_workers())[0]
     mean_d = d[:, 1:].mean(axis=1)  # column 0 is the point itself (distance 0)
     threshold = float(mean_d.mean() + std_ratio * (mean_d.std(ddof=1) if len(mean_d) > 1
                                                    else 0.0))
@@ -295,7 +296,7 @@ def pca_normals(points: np.ndarray, query: np.ndarray, k: int, tree=None) -> np.
     if tree is None:
         tree = cKDTree(points)
     k = min(k, len(points))
-    _, idx = tree.query(points[query], k=k, workers=-1)
+    _, idx = tree.query(points[query], k=k, workers=cores.scipy_workers())
     return least_axes(points[idx])
 
 
@@ -426,7 +427,7 @@ def score_cloud(points: np.ndarray, normals: np.ndarray | None = None,
     # larger and the paper's best score of 0.55 could not be reached).
     fps = farthest_point_sampling(subject, cfg.fps_samples, start_index=0)
     k = min(cfg.normal_neighbors, n_sub)
-    _, nbh = tree.query(subject[fps], k=k, workers=-1)
+    _, nbh = tree.query(subject[fps], k=k, workers=cores.scipy_workers())
     nbh = np.asarray(nbh, dtype=np.int64).reshape(len(fps), k)
     flat = nbh.reshape(-1)
     if normals is not None:

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation, Slerp
 
+from surfcli import cores
 from surfcli.errors import NoAnswerError
 from surfcli.geometry.curvature import least_axes
 
@@ -30,7 +31,7 @@ def pca_normals(cloud_points: np.ndarray, query: np.ndarray, radius_m: float,
 
     Returns ``(foot (m, 3), normal (m, 3))``; normals turned to ``up``."""
     tree = cKDTree(cloud_points)
-    nbrs = tree.query_ball_point(query, r=radius_m, workers=-1)
+    nbrs = tree.query_ball_point(query, r=radius_m, workers=cores.scipy_workers())
     feet, normals = np.empty((len(query), 3)), np.empty((len(query), 3))
     for i, nb in enumerate(nbrs):  # a handful of key points, not the cloud
         if len(nb) < 10:
@@ -105,7 +106,7 @@ def batch_pca_normals(cloud_points: np.ndarray, query: np.ndarray, k: int,
     """PCA normals (m, 3) of the ``k`` nearest reconstruction points of each query point
     (Rusu 2009, one batched KD-tree query and one batched eigen-solve), turned to ``up``."""
     tree = cKDTree(cloud_points)
-    _, nb = tree.query(query, k=min(k, len(cloud_points)), workers=-1)
+    _, nb = tree.query(query, k=min(k, len(cloud_points)), workers=cores.scipy_workers())
     n = least_axes(cloud_points[nb])
     return np.where((n @ up)[:, None] >= 0, n, -n)
 

@@ -52,6 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.rus.stdsort import std_sort_order
 
 
@@ -325,7 +326,7 @@ def _knn_search(p32: np.ndarray, k: int, backend: str,
     from scipy.spatial import cKDTree
 
     tree = cKDTree(p32.astype(np.float64))
-    _, i = tree.query(q.astype(np.float64), k=k, workers=-1)
+    _, i = tree.query(q.astype(np.float64), k=k, workers=cores.scipy_workers())
     return np.asarray(i, np.int64).reshape(len(q), k)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from surfcli import cores
 from surfcli.measure.wound import MeasureConfig
 from surfcli.stages.result import StageResult
 
@@ -350,7 +351,7 @@ def _compare(config) -> StageResult:
             T = reg["dst_T_src"]
             bed = pts_b[bed_b] @ T[:3, :3].T + T[:3, 3]
             ref = pts_a[bed_a] if bed_a.sum() >= 10 else pts_a
-            d, i = cKDTree(ref).query(bed, workers=-1)
+            d, i = cKDTree(ref).query(bed, workers=cores.scipy_workers())
             n = np.asarray(body_a["frame"]["normal"], float)
             signed = (bed - ref[i]) @ n    # + : visit b's bed lies higher (filling in)
             lim = max(float(np.percentile(np.abs(signed), 98)), 1e-4)

@@ -50,6 +50,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.errors import InputError
 from surfcli.rig.sim.phantoms.implicit import capsule, rounded_box, smax, smin
 from surfcli.rig.sim.phantoms.labels import LABELS, label_names
@@ -332,7 +333,7 @@ def _labels(b: AdultLegBody, v: np.ndarray) -> np.ndarray:
     x_fold = b.dx_asis * np.clip((y - b.y_pt) / (b.y_asis - b.y_pt), 0.0, 1.0)
     lab[q[:, 0] < x_fold] = LABELS["torso"]
     for side, name in ((1, "inguinal_left"), (-1, "inguinal_right")):
-        d, _ = cKDTree(b.ligament_xy(side, 200)).query(v[:, :2], workers=-1)
+        d, _ = cKDTree(b.ligament_xy(side, 200)).query(v[:, :2], workers=cores.scipy_workers())
         lab[(d < 0.025) & (q[:, 2] > 0.02)] = LABELS[name]
     if b.p.panniculus_m > 0:  # the apron is abdomen, also where it lies over the fold
         lab[b.sdf(v, pannus=False) > 0.002] = LABELS["torso"]

@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.errors import InputError
 from surfcli.rig.sim.phantoms import occluders as occ
 from surfcli.rig.sim.phantoms.implicit import (gradient, graded_axis, mesh_implicit, smax, smin,
@@ -248,7 +249,7 @@ def _labels(g: LegGeometry, v: np.ndarray) -> np.ndarray:
 def _dist_to_polyline_xy(q: np.ndarray, poly: np.ndarray) -> np.ndarray:
     from scipy.spatial import cKDTree
 
-    d, _ = cKDTree(poly).query(q, workers=-1)
+    d, _ = cKDTree(poly).query(q, workers=cores.scipy_workers())
     return d
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.rig.sim.phantoms.labels import LABELS
 from surfcli.rig.sim.phantoms.noise import SmoothNoise3D
 
@@ -105,7 +106,7 @@ def periwound(skin_v: np.ndarray, rim: np.ndarray, width: float = 0.01) -> tuple
     (n,) toward erythema (inflamed periwound skin, redder nearer the rim)."""
     from scipy.spatial import cKDTree
 
-    d, _ = cKDTree(rim).query(skin_v, workers=-1)
+    d, _ = cKDTree(rim).query(skin_v, workers=cores.scipy_workers())
     w = np.clip(1 - d / width, 0, 1)
     return d < width, w
 

@@ -1,17 +1,23 @@
-"""The ICP with and without its cycle check, side by side.
+"""The ICP's two speed-ups, each side by side with the loop as it was.
 
-Near convergence one correspondence can flip in and out at the gate for ever; Open3D's stop
-rule then never fires and the ICP runs to its step limit (docs/registration.md, "ICP that
-cycles stops without losing its answer"). ``pairwise._icp`` recognises the cycle and returns
-the state its last step would land on. Both sides run here, in one process, interleaved
-(A B, then B A per round), on the registration bench's 4-view wound-pressure PhoXi M
-alignment and its 300k-point pair (bench_registration.py); the "without" side patches
-``pairwise._cycle`` to find no cycle, which is the loop as it was. Rows: the median wall of
-each side, the ratio, the step counts, and the largest difference between the two sides'
-poses (they agree to the 14th digit when the answer is unchanged).
+1. *The cycle check.* Near convergence one correspondence can flip in and out at the gate for
+   ever; Open3D's stop rule then never fires and the ICP runs to its step limit
+   (docs/registration.md, "ICP that cycles stops without losing its answer").
+   ``pairwise._icp`` recognises the cycle and returns the state its last step would land on.
+   The "without" side patches ``pairwise._cycle`` to find no cycle.
+2. *The grid search.* The correspondences (the nearest target point within the gate) come
+   from ``knn_grid.NearestGrid``, a grid of the target built once per gate; the "cKDTree"
+   side replaces it with scipy's ``cKDTree`` queried as before (``workers=-1``), for the
+   ICP steps and for the pair's scores and residuals.
 
-``python bench/run.py --only icp_cycle`` (about 4 minutes on 2 cores), or
-``BENCH_ICP_CYCLE_ROUNDS=N`` for more rounds.
+Both sides run in one process, interleaved (A B, then B A per round), on the registration
+bench's 4-view wound-pressure PhoXi M alignment and its 300k-point pair
+(bench_registration.py). Rows: the median wall of each side, the ratio, the step counts, and
+the largest difference between the two sides' poses (they agree to the 14th digit when the
+answer is unchanged).
+
+``python bench/run.py --only icp`` (about 8 minutes on 2 cores), or
+``BENCH_ICP_ROUNDS=N`` for more rounds.
 """
 
 from __future__ import annotations
@@ -35,11 +41,25 @@ def _cases(d: Path):
     return pressure, pair
 
 
-def _run(what, pressure, pair, cycles: bool) -> dict:
+class _KDTree:
+    """scipy's ``cKDTree`` behind ``NearestGrid``'s interface: the search as it was."""
+
+    def __init__(self, points, cell_m):
+        from scipy.spatial import cKDTree
+
+        self.tree = cKDTree(points)
+
+    def query(self, x, distance_upper_bound, workers=1):
+        return self.tree.query(x, distance_upper_bound=distance_upper_bound, workers=-1)
+
+
+def _run(what, pressure, pair, variant: str) -> dict:
+    """One alignment with ``variant``: "now" (the code as it is), "no cycle check" or
+    "cKDTree"."""
     import surfcli.registration.pairwise as pw
     from surfcli.registration.align import AlignConfig, align_recordings
 
-    saved, steps = pw._cycle, []
+    saved, steps = (pw._cycle, pw.NearestGrid), []
     icp = pw._icp
 
     def counted(*a, **k):
@@ -48,8 +68,12 @@ def _run(what, pressure, pair, cycles: bool) -> dict:
         return r
 
     pw._icp = counted
-    if not cycles:
+    if variant == "no cycle check":
         pw._cycle = lambda *a: 0
+    elif variant == "cKDTree":
+        pw.NearestGrid = _KDTree
+        for p in (pair if what == "pair" else []):
+            p.__dict__.pop("_grids", None)
     try:
         t = time.perf_counter()
         if what == "align":
@@ -59,34 +83,42 @@ def _run(what, pressure, pair, cycles: bool) -> dict:
             T = np.asarray(pw.align_pair(pair[1], pair[0], None, 0.02, True).target_T_source)
         wall = time.perf_counter() - t
     finally:
-        pw._cycle, pw._icp = saved, icp
+        (pw._cycle, pw.NearestGrid), pw._icp = saved, icp
+        for p in (pair if what == "pair" else []):
+            p.__dict__.pop("_grids", None)
     return {"wall": wall, "T": T, "runs": len(steps), "at_limit": sum(steps)}
 
 
+_COMPARISONS = (("no cycle check", "with the cycle check / without"),
+                ("cKDTree", "grid search / cKDTree"))
+
+
 def run() -> list[dict]:
-    rounds = int(os.environ.get("BENCH_ICP_CYCLE_ROUNDS", "2"))
+    rounds = int(os.environ.get("BENCH_ICP_ROUNDS", "2"))
     rows = []
     with tempfile.TemporaryDirectory() as d:
         pressure, pair = _cases(Path(d))
-        for what, label in (("align", "align 4 NBV views of wound-pressure (phoxi-m, seed 3)"),
-                            ("pair", "pairwise alignment of two 300k-point recordings")):
-            runs: dict[bool, list[dict]] = {True: [], False: []}
-            l0 = os.getloadavg()[0]
-            for k in range(rounds):
-                for cycles in ((True, False) if k % 2 == 0 else (False, True)):
-                    runs[cycles].append(_run(what, pressure, pair, cycles))
-            l1 = os.getloadavg()[0]
-            on = float(np.median([r["wall"] for r in runs[True]]))
-            off = float(np.median([r["wall"] for r in runs[False]]))
-            dT = max(float(np.abs(a["T"] - b["T"]).max())
-                     for a in runs[True] for b in runs[False])
-            rows.append({
-                "name": f"{label}: wall with the cycle check / without", "value": on / off,
-                "unit": "ratio", "target": "-",
-                "note": (f"median {on:.2f} s / {off:.2f} s over {rounds} rounds, interleaved; "
-                         f"ICP runs {runs[True][0]['runs']}, of them ending at their step limit: "
-                         f"{runs[True][0]['at_limit']} reported (cycles) / "
-                         f"{runs[False][0]['at_limit']} run to it; largest pose difference "
-                         f"between the sides {dT:.1e}; load average {l0:.1f} before, "
-                         f"{l1:.1f} after, on {os.cpu_count()} cores")})
+        for other, what_is in _COMPARISONS:
+            for what, label in (("align", "align 4 NBV views of wound-pressure (phoxi-m, "
+                                          "seed 3)"),
+                                ("pair", "pairwise alignment of two 300k-point recordings")):
+                runs: dict[str, list[dict]] = {"now": [], other: []}
+                l0 = os.getloadavg()[0]
+                for k in range(rounds):
+                    for v in (("now", other) if k % 2 == 0 else (other, "now")):
+                        runs[v].append(_run(what, pressure, pair, v))
+                l1 = os.getloadavg()[0]
+                on = float(np.median([r["wall"] for r in runs["now"]]))
+                off = float(np.median([r["wall"] for r in runs[other]]))
+                dT = max(float(np.abs(a["T"] - b["T"]).max())
+                         for a in runs["now"] for b in runs[other])
+                rows.append({
+                    "name": f"{label}: wall {what_is}", "value": on / off,
+                    "unit": "ratio", "target": "-",
+                    "note": (f"median {on:.2f} s / {off:.2f} s over {rounds} rounds, "
+                             f"interleaved; ICP runs {runs['now'][0]['runs']}, of them ending "
+                             f"at their step limit: {runs['now'][0]['at_limit']} / "
+                             f"{runs[other][0]['at_limit']}; largest pose difference "
+                             f"between the sides {dT:.1e}; load average {l0:.1f} before, "
+                             f"{l1:.1f} after, on {os.cpu_count()} cores")})
     return rows

@@ -29,7 +29,7 @@ from surfcli.geometry.voxel_grid import voxel_downsample
 from surfcli.runs.clouds import read_cloud
 from surfcli.rus.flann_ties import flann_tree
 from surfcli.rus.region_growing import knn_graph, region_growing_rgb
-from surfcli.geometry.knn_grid import knn_distances
+from surfcli.geometry.knn_grid import NearestGrid, knn_distances
 from surfcli.rus.region_growing_jit import connected_components, knn_rows_brute
 
 c = read_cloud(sys.argv[1])
@@ -44,12 +44,14 @@ t = flann_tree(v.points.astype(np.float32))
 p32 = np.ascontiguousarray(v.points, dtype=np.float32)
 rows = np.arange(0, len(p32), 97, dtype=np.int64)
 nb = knn.index[:, 1:4].ravel()
+near_d, near_j = NearestGrid(v.points, 0.003).query(v.points[::3] + 0.002, 0.004, workers=2)
 out = dict(points=c.points, colors=c.colors, index=knn.index, d2=knn.sqdist, segments=rg.segments,
            labels=rg.labels, curvature=surface_variation(v.points, knn.index[:, :30]),
            curvature_wide=surface_variation(v.points, knn.index, k=50),
            within_c=count_within(np.ascontiguousarray(d), offsets, 0.002),
            within_f=count_within(np.asfortranarray(d), offsets, 0.002),
-           nn=knn_distances(v.points, v.points, 2), brute=knn_rows_brute(p32, rows, 40),
+           nn=knn_distances(v.points, v.points, 2), near_d=near_d, near_j=near_j,
+           brute=knn_rows_brute(p32, rows, 40),
            comp=connected_components(len(p32), np.repeat(np.arange(len(p32)), 3), nb),
            **{f"tree_{k}": np.asarray(getattr(t, k)) for k in
               ("position", "leaf", "parent", "side", "depth", "divfeat", "divlow", "divhigh")})
@@ -119,7 +121,7 @@ def test_every_aot_kernel_is_in_the_extension():
     for name in jit.AOT_MODULES:
         __import__(name)
     aot = [k for k in jit._kernels if k.aot is not None]
-    assert len(aot) == 14
+    assert len(aot) == 15
     assert all(callable(getattr(mod, jit._symbol(k), None)) for k in aot)
     assert mod.source_hash() == jit.kernels_hash()
 

@@ -134,7 +134,7 @@ def test_degenerate_inputs_give_one_line_and_the_documented_code(cli, tmp_path):
 
 
 def test_icp_takes_open3ds_steps_and_recovers_a_known_motion():
-    """pairwise._icp (cKDTree, trees built once) against Open3D's registration_icp on a wavy
+    """pairwise._icp (grids built once, knn_grid.NearestGrid) against Open3D's registration_icp on a wavy
     surface moved 3 deg / 5 mm: the same pose after the same steps, and the motion undone."""
     import open3d as o3d
 
@@ -193,14 +193,62 @@ def test_icp_in_a_cycle_ends_where_open3ds_steps_end_without_taking_them():
                                    reg.TransformationEstimationPointToPlane(),
                                    reg.ICPConvergenceCriteria(1e-7, 1e-7, it))
         trees = _Trees()
-        pcd, pts, nrm, tree = trees._d.setdefault(id(tgt), (tgt, *trees.get(tgt)))
-        counting = Counting(tree)
-        trees._d[id(tgt)] = (pcd, pts, nrm, counting)
+        counting = Counting(trees.nearest(tgt, 0.001))
+        trees._grids[(id(tgt), 0.001)] = counting
         mine = _icp(src, tgt, 0.001, np.eye(4), it, 1e-7, trees)
         np.testing.assert_allclose(mine.transformation, ref.transformation, atol=1e-12)
         assert abs(mine.fitness - ref.fitness) < 1e-12
         assert len(mine.correspondence_set) == len(ref.correspondence_set)
         assert mine.iterations == it and counting.queries < 30
+
+
+def test_bounded_nearest_grid_answers_as_ckdtree_does():
+    """knn_grid.NearestGrid, the ICP's correspondence search, against scipy's cKDTree with
+    the same bound: the same distances bit for bit and the same indices (of points at exactly
+    one distance, the lowest), inf and n beyond the bound, on random points, a wavy surface,
+    a lattice (equal distances), duplicates, queries outside the cloud, several cell sizes
+    and two threads; a known answer on a plane; malformed input refused."""
+    from scipy.spatial import cKDTree
+
+    from surfcli.geometry.knn_grid import NearestGrid
+
+    rng = np.random.default_rng(11)
+    xy = rng.random((4000, 2))
+    clouds = [rng.random((3000, 3)),
+              np.column_stack([xy, 0.05 * np.sin(9 * xy[:, 0])]),
+              np.indices((12, 12, 12)).reshape(3, -1).T * 0.05,
+              np.repeat(rng.random((500, 3)), 3, axis=0),
+              rng.random((1, 3))]
+    for p in clouds:
+        tree = cKDTree(p)
+        q = np.r_[p[rng.choice(len(p), min(len(p), 500), replace=False)]
+                  + rng.normal(0, 0.01, (min(len(p), 500), 3)),
+                  rng.uniform(-0.5, 1.5, (9000, 3))]
+        for bound in (0.004, 0.03, 0.3, 5.0):
+            d0, j0 = tree.query(q, distance_upper_bound=bound)
+            for cell in (0.5 * bound, 0.01, 0.2):
+                d, j = NearestGrid(p, cell).query(q, bound, workers=2)
+                assert np.array_equal(d, d0), (len(p), bound, cell)
+                far = ~np.isfinite(d0)
+                assert np.all(j[far] == len(p))
+                # the lowest index among the points at exactly that distance
+                near = np.flatnonzero(~far)[:200]
+                dd = np.sqrt(((q[near, None, :] - p[None, :, :]) ** 2).sum(-1))
+                lowest = np.argmax(dd == d0[near, None], axis=1)
+                assert np.array_equal(j[near], lowest), (len(p), bound, cell)
+    # a plane of points 1 mm apart; a query 3 mm above the point (0.02, 0.03, 0)
+    g = np.indices((50, 50)).reshape(2, -1).T * 0.001
+    plane = np.column_stack([g, np.zeros(len(g))])
+    grid = NearestGrid(plane, 0.0025)
+    d, j = grid.query(np.array([[0.02, 0.03, 0.003], [0.02, 0.03, 0.006]]), 0.005)
+    assert d[0] == pytest.approx(0.003, abs=1e-15) and np.allclose(plane[j[0]], [0.02, 0.03, 0])
+    assert d[1] == np.inf and j[1] == len(plane)
+    d, j = NearestGrid(plane[:0], 0.001).query(plane[:3], 0.01)
+    assert np.all(d == np.inf) and np.all(j == 0)
+    with pytest.raises(ValueError):
+        NearestGrid(plane[:, :2], 0.001)
+    with pytest.raises(ValueError):
+        grid.query(plane[:, :2], 0.01)
 
 
 def test_the_bunny_pair_lands_on_stanfords_published_alignment(cli, tmp_path):

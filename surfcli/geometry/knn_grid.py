@@ -14,6 +14,8 @@ query.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from surfcli.geometry.jit import bucket_order, njit
@@ -166,3 +168,149 @@ def _knn(pts, qs, k, lo, h, dims):
             out[q, t] = np.sqrt(best[t])
     return out
 
+
+
+class NearestGrid:
+    """The nearest of ``points`` within a distance bound, as scipy's
+    ``cKDTree(points).query(queries, distance_upper_bound=bound)`` answers it (the distance
+    bit for bit, ``inf`` and index ``n`` where no point is nearer than the bound; of two
+    points at exactly the same distance, the lower index), by a compiled search of a uniform
+    grid of cells built once. ICP asks this of the same target cloud at every step with a
+    gate of a few point spacings; there a cell holds a point or two, a match is found within
+    the cells around the query's, and a query with no point within the gate visits only the
+    cells the gate reaches. ``cell_m``: the cells' edge (doubled until the dense grid has
+    at most max(8 n, 65536) cells)."""
+
+    def __init__(self, points: np.ndarray, cell_m: float):
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError("points must be (n, 3)")
+        self.n = n = len(pts)
+        self.lo = pts.min(axis=0) if n else np.zeros(3)
+        ext = (pts.max(axis=0) - self.lo) if n else np.zeros(3)
+        self.h, self.dims = _dense_grid(ext, float(cell_m), max(n, 1))
+        c = np.minimum(((pts - self.lo) / self.h).astype(np.int64), self.dims - 1)
+        key = (c[:, 0] * self.dims[1] + c[:, 1]) * self.dims[2] + c[:, 2]
+        # bucket_order's arrays, by numpy (a kernel called from Python without an ``aot``
+        # signature would load numba)
+        self.order = np.argsort(key, kind="stable")
+        self.start = np.zeros(int(np.prod(self.dims)) + 1, np.int64)
+        np.cumsum(np.bincount(key, minlength=len(self.start) - 1), out=self.start[1:])
+        self.sorted = np.ascontiguousarray(pts[self.order])
+
+    def query(self, x: np.ndarray, distance_upper_bound: float,
+              workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, index) of the nearest point of each of ``x`` (q, 3) nearer than
+        ``distance_upper_bound`` (``cKDTree.query``'s names for k = 1); ``workers`` threads
+        search parts of the queries at once (the loop releases the GIL; -1: one per core)."""
+        q = np.ascontiguousarray(x, dtype=np.float64)
+        bound = distance_upper_bound
+        threads = (os.cpu_count() or 1) if workers == -1 else int(workers)
+        if q.ndim != 2 or q.shape[1] != 3:
+            raise ValueError("queries must be (n, 3)")
+        dist = np.full(len(q), np.inf)
+        idx = np.full(len(q), self.n, np.int64)
+        if self.n == 0 or len(q) == 0 or not bound > 0:
+            return dist, idx
+        ub2 = float(bound) * float(bound)
+        parts = max(1, min(int(threads), len(q) // 4096))
+        cuts = np.linspace(0, len(q), parts + 1).astype(np.int64)
+
+        def run(i):
+            a, b = cuts[i], cuts[i + 1]
+            _nearest(self.sorted, self.order, self.start, self.lo, self.h, self.dims,
+                     q[a:b], ub2, dist[a:b], idx[a:b])
+
+        if parts == 1:
+            run(0)
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(max_workers=parts) as ex:
+                list(ex.map(run, range(parts)))
+        return dist, idx
+
+
+@njit(**_JIT, aot="void(f8[:, ::1], i8[::1], i8[::1], f8[::1], f8, i8[::1], f8[:, ::1], f8, "
+                  "f8[::1], i8[::1])")
+def _nearest(sp, order, start, lo, h, dims, qs, ub2, dist, idx):
+    d0, d1, d2 = dims[0], dims[1], dims[2]
+    ncell = d0 * d1 * d2
+    rmax = max(d0, max(d1, d2))
+    # a point's cell may be off by one where it lies within rounding of a cell face: every
+    # bound below is lowered by far more than that error (as in _knn)
+    eps = 1e-12 * (max(abs(lo[0]), max(abs(lo[1]), abs(lo[2]))) + max(d0, max(d1, d2)) * h
+                   + h) + 1e-9 * h
+    nq = qs.shape[0]
+    # the queries in the order of their cells: neighbouring queries visit the same cells
+    qc = np.empty((nq, 3), np.int64)
+    qkey = np.empty(nq, np.int64)
+    for q in range(nq):
+        for a in range(3):
+            v = (qs[q, a] - lo[a]) / h
+            c = np.int64(v) if v > 0 else np.int64(0)
+            qc[q, a] = min(c, dims[a] - 1)
+        qkey[q] = (qc[q, 0] * d1 + qc[q, 1]) * d2 + qc[q, 2]
+    _, qorder = bucket_order(qkey, ncell)
+    for qi in range(nq):
+        q = qorder[qi]
+        x, y, z = qs[q, 0], qs[q, 1], qs[q, 2]
+        c0, c1, c2 = qc[q, 0], qc[q, 1], qc[q, 2]
+        best = ub2
+        bj = -1
+        r = 0
+        while True:
+            for a in range(max(c0 - r, 0), min(c0 + r, d0 - 1) + 1):
+                ea = abs(a - c0) == r
+                ga = max(max(lo[0] + a * h - x, x - (lo[0] + (a + 1) * h)) - eps, 0.0)
+                ga = ga * ga
+                if ga >= best:
+                    continue
+                for b in range(max(c1 - r, 0), min(c1 + r, d1 - 1) + 1):
+                    eb = ea or abs(b - c1) == r
+                    gb = max(max(lo[1] + b * h - y, y - (lo[1] + (b + 1) * h)) - eps, 0.0)
+                    gb = ga + gb * gb
+                    if gb >= best:
+                        continue
+                    base = (a * d1 + b) * d2
+                    for c in range(max(c2 - r, 0), min(c2 + r, d2 - 1) + 1):
+                        if not (eb or abs(c - c2) == r):
+                            continue   # inside the shell: visited
+                        gc = max(max(lo[2] + c * h - z, z - (lo[2] + (c + 1) * h)) - eps,
+                                 0.0)
+                        if gb + gc * gc >= best:
+                            continue
+                        cc = base + c
+                        for j in range(start[cc], start[cc + 1]):
+                            dx = x - sp[j, 0]
+                            dy = y - sp[j, 1]
+                            dz = z - sp[j, 2]
+                            s = 0.0 + dx * dx
+                            s = s + dy * dy
+                            s = s + dz * dz
+                            if s < best or (s == best and bj >= 0 and order[j] < bj):
+                                best = s
+                                bj = order[j]
+            if r >= rmax:
+                break
+            # distance from the query to the outside of the cube of cells visited
+            g = np.inf
+            if c0 - r > 0:
+                g = min(g, x - (lo[0] + (c0 - r) * h))
+            if c0 + r < d0 - 1:
+                g = min(g, lo[0] + (c0 + r + 1) * h - x)
+            if c1 - r > 0:
+                g = min(g, y - (lo[1] + (c1 - r) * h))
+            if c1 + r < d1 - 1:
+                g = min(g, lo[1] + (c1 + r + 1) * h - y)
+            if c2 - r > 0:
+                g = min(g, z - (lo[2] + (c2 - r) * h))
+            if c2 + r < d2 - 1:
+                g = min(g, lo[2] + (c2 + r + 1) * h - z)
+            g -= eps
+            if g == np.inf or (g > 0 and best < g * g * (1.0 - 1e-12)):
+                break
+            r += 1
+        if bj >= 0:
+            dist[q] = np.sqrt(best)
+            idx[q] = bj

@@ -56,7 +56,9 @@ from typing import Any
 
 import numpy as np
 
+from surfcli import cores
 from surfcli.cores import open3d_one_thread
+from surfcli.geometry.knn_grid import NearestGrid
 from surfcli.geometry.transforms import rotation_angle
 from surfcli.registration.features import PreparedCloud
 from surfcli.registration.validity import (Check, ValidityConfig, centre_and_radius,
@@ -226,22 +228,41 @@ class IcpResult:
 
 
 class _Trees:
-    """Points, normals and a ``cKDTree`` per Open3D cloud, built once per pair: every ICP
-    run, score and residual of a pair queries the same few clouds (Open3D's ICP and
-    ``evaluate_registration`` build a new tree on each call)."""
+    """Points, normals, a ``cKDTree`` and bounded-nearest grids per Open3D cloud, built once
+    per pair: every ICP run, score and residual of a pair queries the same few clouds
+    (Open3D's ICP and ``evaluate_registration`` build a new tree on each call)."""
 
     def __init__(self):
         self._d: dict[int, tuple] = {}
+        self._trees: dict[int, Any] = {}
+        self._grids: dict[tuple[int, float], NearestGrid] = {}
 
-    def get(self, pcd):
+    def get(self, pcd) -> tuple[np.ndarray, np.ndarray | None]:
+        """The cloud's points and normals (None without normals)."""
+        k = id(pcd)
+        if k not in self._d:
+            nrm = np.asarray(pcd.normals) if pcd.has_normals() else None
+            self._d[k] = (pcd, np.asarray(pcd.points), nrm)
+        return self._d[k][1:]
+
+    def tree(self, pcd):
+        """A ``cKDTree`` of the cloud's points."""
         from scipy.spatial import cKDTree
 
         k = id(pcd)
-        if k not in self._d:
-            pts = np.asarray(pcd.points)
-            nrm = np.asarray(pcd.normals) if pcd.has_normals() else None
-            self._d[k] = (pcd, pts, nrm, cKDTree(pts))
-        return self._d[k][1:]
+        if k not in self._trees:
+            self._trees[k] = cKDTree(self.get(pcd)[0])
+        return self._trees[k]
+
+    def nearest(self, pcd, bound: float) -> NearestGrid:
+        """The cloud's grid for nearest-point queries within ``bound``: cells of half the
+        bound (the time of a query hardly depends on the cell: 12.6-14.4 ms for 75k queries
+        of a 75k-point polish cloud within 1 mm with cells of 0.9-2.7 mm, 37 ms with
+        ``cKDTree``; 7-9 ms against 16-22 ms on its 36k-point voxel cloud at 1-10 mm)."""
+        k = (id(pcd), float(bound))
+        if k not in self._grids:
+            self._grids[k] = NearestGrid(self.get(pcd)[0], 0.5 * float(bound))
+        return self._grids[k]
 
 
 def _euler_pose(x: np.ndarray) -> np.ndarray:
@@ -273,12 +294,14 @@ def _icp(source, target, distance: float, init: np.ndarray, iterations: int,
     bench/bench_registration_suite.py."""
     trees = trees or _Trees()
     P0 = trees.get(source)[0]
-    Q, N, tree = trees.get(target)
+    Q, N = trees.get(target)
+    grid = trees.nearest(target, distance)
+    threads = cores.threads(2)
     T = np.array(init, dtype=np.float64, copy=True)
 
     def match(T):
         P = P0 @ T[:3, :3].T + T[:3, 3]
-        d, j = tree.query(P, distance_upper_bound=distance, workers=-1)
+        d, j = grid.query(P, distance, threads)
         ok = np.flatnonzero(np.isfinite(d))
         if len(ok) == 0:
             return P, ok, j[:0], 0.0, 0.0
@@ -394,12 +417,24 @@ def _own_noise(p: PreparedCloud) -> float:
     return cache["_own_noise"]
 
 
-def _matched(points: np.ndarray, tree, T: np.ndarray, distance: float):
-    """Share of ``points`` (after ``T``) with a tree point within ``distance``, the RMSE of
+def _grid(p: PreparedCloud, bound: float, which: str = "subject") -> NearestGrid:
+    """A grid of the fine cloud or its subject (as ``_tree``) for nearest-point queries
+    within ``bound`` (``_Trees.nearest``), built once per prepared cloud and bound."""
+    cache = p.__dict__.setdefault("_grids", {})
+    if which == "subject" and p.subject is None:
+        which = "fine"
+    k = (which, float(bound))
+    if k not in cache:
+        cache[k] = NearestGrid(np.asarray((p.fine if which == "fine" else p.subject).points),
+                               0.5 * float(bound))
+    return cache[k]
+
+
+def _matched(points: np.ndarray, grid: NearestGrid, T: np.ndarray, distance: float):
+    """Share of ``points`` (after ``T``) with a grid point within ``distance``, the RMSE of
     those distances and their count: Open3D's ``evaluate_registration`` (fitness,
-    inlier_rmse, correspondences) on a tree built once."""
-    d, _ = tree.query(points @ T[:3, :3].T + T[:3, 3], distance_upper_bound=distance,
-                      workers=-1)
+    inlier_rmse, correspondences) on a grid built once."""
+    d, _ = grid.query(points @ T[:3, :3].T + T[:3, 3], distance, cores.threads(2))
     d = d[np.isfinite(d)]
     if len(points) == 0 or len(d) == 0:
         return 0.0, 0.0, 0
@@ -408,8 +443,9 @@ def _matched(points: np.ndarray, tree, T: np.ndarray, distance: float):
 
 def _score(source: PreparedCloud, target: PreparedCloud, T: np.ndarray, distance: float):
     """Matched shares in both directions on the subjects, and the forward inlier RMSE."""
-    f, rmse, n = _matched(np.asarray(source.fine_subject.points), _tree(target), T, distance)
-    b, _, _ = _matched(np.asarray(target.fine_subject.points), _tree(source),
+    f, rmse, n = _matched(np.asarray(source.fine_subject.points), _grid(target, distance), T,
+                          distance)
+    b, _, _ = _matched(np.asarray(target.fine_subject.points), _grid(source, distance),
                        np.linalg.inv(T), distance)
     return float(f), float(b), float(rmse), int(n)
 
@@ -427,8 +463,8 @@ def _polish_noise(p: PreparedCloud, trees: _Trees) -> float:
     one its ICP steps query)."""
     cache = p.__dict__
     if "_polish_noise" not in cache:
-        pts, nrm, tree = trees.get(p.polish)
-        cache["_polish_noise"] = own_residual(pts, nrm, tree=tree)
+        pts, nrm = trees.get(p.polish)
+        cache["_polish_noise"] = own_residual(pts, nrm, tree=trees.tree(p.polish))
     return cache["_polish_noise"]
 
 
@@ -594,10 +630,10 @@ def _align_pair(source, target, config, coarse_voxel_m, trusted_prior, source_in
     sp, sn = _arrays(source.fine_subject)
     tp, tn = _arrays(target.fine_subject)
     cross, mp, mn = cross_residual(sp, tp, tn, T, config.fine_icp_distance_m,
-                                   tgt_tree=_tree(target))
+                                   tgt_tree=_grid(target, config.fine_icp_distance_m))
     fp, fpn = _arrays(source.fine)
     _, hp, hn = cross_residual(fp, *_arrays(target.fine), T, config.fine_icp_distance_m,
-                               tgt_tree=_tree(target, "fine"))
+                               tgt_tree=_grid(target, config.fine_icp_distance_m, "fine"))
     cond, eig = conditioning(hp, hn)
     info = np.zeros((6, 6))
     if with_information:   # one thread: a parallel sum is not repeatable to the last bit

@@ -210,6 +210,14 @@ def test_nbv_venous_completes_in_two_views_with_coverage(nbv_cli, venous, tmp_pa
     assert dflt["cloud_to_mesh"] == given["cloud_to_mesh"]
     assert dflt["coverage"]["density_requirement"].startswith("7 points")
     assert dflt["coverage"]["density"] > 0.9
+    assert not any("pose error" in w for w in dflt["warnings"])
+    # without --icp the model is measured where the arm reported its first view: the figure
+    # carries the arm's pose error, and eval says so
+    r = nbv_cli("eval", run, "--scene", venous, "--name", "no-icp", "--json")
+    assert r.code == 0, r
+    raw = json.loads(r.out)
+    assert any("pose error" in w and "--icp" in w for w in raw["warnings"])
+    assert raw["cloud_to_mesh"]["mean_m"] > given["cloud_to_mesh"]["mean_m"]
 
 
 def test_nbv_plane_scene_no_wound_exit_1(nbv_cli, tmp_path):

@@ -75,7 +75,14 @@ def run(run, config: Config) -> StageResult:
     rec = load_reconstruction(run, config.capture, input_path, cluster=False,
                               units=config.units)
     name = check_name(rec.name if config.name is None else config.name, "result name")
-    for w in rec.warnings:
+    warnings = list(rec.warnings)
+    if not cfg.icp and input_path is not None and _is_nbv_model(run, input_path):
+        # nbv/final.ply is in the frame of its first view, placed at the arm's reported pose
+        warnings.append("nbv/final.ply is measured where the arm reported its first view, so "
+                        "the errors include the arm's pose error (millimetres), not only the "
+                        "reconstruction's; add --icp for the reconstruction's own accuracy "
+                        "(docs/score.md)")
+    for w in warnings:
         console.warn(w)
 
     # The truth lives in the scene frame; clouds in the base frame (docs/run-directory.md).
@@ -92,7 +99,7 @@ def run(run, config: Config) -> StageResult:
                                 [(m.vertices, m.triangles) for m in others], cfg)
         body = {"name": name, "input": rec.source, "scene": str(config.scene), "target": role,
                 "target_meshes": [m.name for m in targets], "frame": "scene",
-                **result.summary(), "warnings": rec.warnings}
+                **result.summary(), "warnings": warnings}
         out = write_json(run.path(layout.result(layout.EVAL_DIR, name)), "eval", 1, body)
         files.append(out)
         r.output(out)
@@ -122,7 +129,17 @@ def run(run, config: Config) -> StageResult:
             ("coverage within tau / dense", f"{result.coverage_tau:.1%} / "
                                             f"{result.coverage_density:.1%}"),
             ("file", out)],
-        files=files, warnings=list(rec.warnings))
+        files=files, warnings=warnings)
+
+
+def _is_nbv_model(run, path: str) -> bool:
+    """Whether ``path`` is the run's own ``nbv/final.ply``."""
+    from pathlib import Path
+
+    from surfcli.runs import layout
+
+    final = run.path(layout.NBV_FINAL)
+    return final.is_file() and Path(path).resolve() == final.resolve()
 
 
 def _nbv_default(run, config: Config, cfg: EvalConfig) -> tuple[str | None, EvalConfig]:
@@ -132,7 +149,6 @@ def _nbv_default(run, config: Config, cfg: EvalConfig) -> tuple[str | None, Eval
     its voxels (``EvalConfig.density_voxel_m``, the nbv config's ``final_voxel_m``)."""
     import dataclasses
     import json
-    from pathlib import Path
 
     from surfcli.errors import InputError
     from surfcli.runs import layout
@@ -142,7 +158,7 @@ def _nbv_default(run, config: Config, cfg: EvalConfig) -> tuple[str | None, Eval
     if path is None and config.capture is None and final.is_file() and \
             set(run.captures()) <= {"nbv"}:
         path = str(final)
-    if path is None or not final.is_file() or Path(path).resolve() != final.resolve():
+    if path is None or not _is_nbv_model(run, path):
         return path, cfg
     voxel = 0.001
     cpath = run.config_path("nbv")

@@ -6,7 +6,7 @@
    ``pairwise._icp`` recognises the cycle and returns the state its last step would land on.
    The "without" side patches ``pairwise._cycle`` to find no cycle.
 2. *The grid search.* The correspondences (the nearest target point within the gate) come
-   from ``knn_grid.NearestGrid``, a grid of the target built once per gate; the "cKDTree"
+   from ``knn_grid.nearest_index``, a grid of the target built once per gate; the "cKDTree"
    side replaces it with scipy's ``cKDTree`` queried as before (``workers=-1``), for the
    ICP steps and for the pair's scores and residuals.
 
@@ -41,25 +41,26 @@ def _cases(d: Path):
     return pressure, pair
 
 
-class _KDTree:
-    """scipy's ``cKDTree`` behind ``NearestGrid``'s interface: the search as it was."""
+def _kdtree(points, bound):
+    """scipy's ``cKDTree`` behind the grid's interface, queried as before (``workers=-1``):
+    the search as it was."""
+    from surfcli.geometry.knn_grid import TreeIndex
 
-    def __init__(self, points, cell_m):
-        from scipy.spatial import cKDTree
+    class KDTree(TreeIndex):
+        def query(self, x, distance_upper_bound, workers=1):
+            return super().query(x, distance_upper_bound, -1)
 
-        self.tree = cKDTree(points)
-
-    def query(self, x, distance_upper_bound, workers=1):
-        return self.tree.query(x, distance_upper_bound=distance_upper_bound, workers=-1)
+    return KDTree(points)
 
 
 def _run(what, pressure, pair, variant: str) -> dict:
     """One alignment with ``variant``: "now" (the code as it is), "no cycle check" or
     "cKDTree"."""
+    import surfcli.geometry.knn_grid as kg
     import surfcli.registration.pairwise as pw
     from surfcli.registration.align import AlignConfig, align_recordings
 
-    saved, steps = (pw._cycle, pw.NearestGrid), []
+    saved, steps = (pw._cycle, kg.nearest_index), []
     icp = pw._icp
 
     def counted(*a, **k):
@@ -71,7 +72,7 @@ def _run(what, pressure, pair, variant: str) -> dict:
     if variant == "no cycle check":
         pw._cycle = lambda *a: 0
     elif variant == "cKDTree":
-        pw.NearestGrid = _KDTree
+        kg.nearest_index = _kdtree
         for p in (pair if what == "pair" else []):
             p.__dict__.pop("_grids", None)
     try:
@@ -83,7 +84,7 @@ def _run(what, pressure, pair, variant: str) -> dict:
             T = np.asarray(pw.align_pair(pair[1], pair[0], None, 0.02, True).target_T_source)
         wall = time.perf_counter() - t
     finally:
-        (pw._cycle, pw.NearestGrid), pw._icp = saved, icp
+        (pw._cycle, kg.nearest_index), pw._icp = saved, icp
         for p in (pair if what == "pair" else []):
             p.__dict__.pop("_grids", None)
     return {"wall": wall, "T": T, "runs": len(steps), "at_limit": sum(steps)}

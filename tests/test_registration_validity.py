@@ -180,26 +180,18 @@ def test_icp_in_a_cycle_ends_where_open3ds_steps_end_without_taking_them():
     tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
     reg = o3d.pipelines.registration
 
-    class Counting:
-        def __init__(self, tree):
-            self.tree, self.queries = tree, 0
-
-        def query(self, *a, **k):
-            self.queries += 1
-            return self.tree.query(*a, **k)
-
     for it in (99, 100, 101):
         ref = reg.registration_icp(src, tgt, 0.001, np.eye(4),
                                    reg.TransformationEstimationPointToPlane(),
                                    reg.ICPConvergenceCriteria(1e-7, 1e-7, it))
         trees = _Trees()
-        counting = Counting(trees.nearest(tgt, 0.001))
-        trees._grids[(id(tgt), 0.001)] = counting
+        index, queries = trees.nearest(tgt, 0.001), []
+        index.query = lambda *a, q=index.query, **k: (queries.append(1), q(*a, **k))[1]
         mine = _icp(src, tgt, 0.001, np.eye(4), it, 1e-7, trees)
         np.testing.assert_allclose(mine.transformation, ref.transformation, atol=1e-12)
         assert abs(mine.fitness - ref.fitness) < 1e-12
         assert len(mine.correspondence_set) == len(ref.correspondence_set)
-        assert mine.iterations == it and counting.queries < 30
+        assert mine.iterations == it and len(queries) < 30
 
 
 def test_bounded_nearest_grid_answers_as_ckdtree_does():
@@ -207,10 +199,11 @@ def test_bounded_nearest_grid_answers_as_ckdtree_does():
     the same bound: the same distances bit for bit and the same indices (of points at exactly
     one distance, the lowest), inf and n beyond the bound, on random points, a wavy surface,
     a lattice (equal distances), duplicates, queries outside the cloud, several cell sizes
-    and two threads; a known answer on a plane; malformed input refused."""
+    and two threads; a known answer on a plane; malformed input refused; scipy's tree where
+    the points spread too far for the grid."""
     from scipy.spatial import cKDTree
 
-    from surfcli.geometry.knn_grid import NearestGrid
+    from surfcli.geometry.knn_grid import NearestGrid, TreeIndex, nearest_index
 
     rng = np.random.default_rng(11)
     xy = rng.random((4000, 2))
@@ -247,6 +240,29 @@ def test_bounded_nearest_grid_answers_as_ckdtree_does():
     assert np.all(d == np.inf) and np.all(j == 0)
     with pytest.raises(ValueError):
         NearestGrid(plane[:, :2], 0.001)
+    # points too spread for a dense grid of cells near the bound: scipy's tree, same answers
+    spread = np.r_[plane, plane + 100.0]
+    index = nearest_index(spread, 0.005)
+    assert isinstance(index, TreeIndex)
+    assert isinstance(nearest_index(plane, 0.005), NearestGrid)
+    q = spread[::7] + 0.001
+    assert np.array_equal(index.query(q, 0.005)[0],
+                          cKDTree(spread).query(q, distance_upper_bound=0.005)[0])
+    # one index per cloud serves the bounds its cells suit: a grid built for 10 mm (5 mm
+    # cells) answers 5 and 2.5 mm; one built for 1 mm (0.5 mm cells) does not answer 10 mm
+    from surfcli.geometry.knn_grid import NearestIndexes
+
+    built = []
+    indexes = NearestIndexes()
+    get = lambda key, b: indexes.get(key, lambda: (built.append(key), plane)[1], b)  # noqa
+    g10 = get("a", 0.01)
+    assert get("a", 0.005) is g10 and get("a", 0.0025) is g10 and built == ["a"]
+    g1 = get("b", 0.001)
+    assert get("b", 0.01) is not g1 and built == ["a", "b", "b"]
+    q = plane[::5] + 0.0007
+    for b in (0.01, 0.005, 0.0025, 0.001):
+        assert np.array_equal(get("a", b).query(q, b)[0],
+                              cKDTree(plane).query(q, distance_upper_bound=b)[0])
     with pytest.raises(ValueError):
         grid.query(plane[:, :2], 0.01)
 

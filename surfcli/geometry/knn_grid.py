@@ -170,6 +170,67 @@ def _knn(pts, qs, k, lo, h, dims):
 
 
 
+def nearest_index(points: np.ndarray, bound: float):
+    """An index of ``points`` for nearest-point queries within ``bound``
+    (``.query(x, distance_upper_bound, workers)``, as ``cKDTree.query`` with k = 1): a
+    :class:`NearestGrid` with cells of half the bound, or scipy's ``cKDTree`` where the
+    grid's cells hold too many points. A query compares the points of its own cell and
+    those near it; when the points spread too far for a dense grid of small cells (a dense
+    object and a few points metres away) the cells grow and a query compares thousands
+    (200k points in 5 cm and two 10 m away: 13.6 s for 100k queries within 1 mm, against
+    0.3 s for the tree). The measure is the number of points in a point's cell, averaged
+    over the points (sum of squared cell counts / n); beyond ``MAX_CELL_LOAD`` the tree
+    answers. On PCL's real table-scene and milk-carton scans (209k-241k points, 1-5 mm)
+    it is 60-151 and the two take about the same time; on the clouds of the registration
+    bench's 300k-point pair (voxels, polish samples) 2-21."""
+    grid = NearestGrid(points, 0.5 * float(bound))
+    if grid.n == 0:
+        return grid
+    counts = np.diff(grid.start).astype(np.float64)
+    if float(counts @ counts) / grid.n <= MAX_CELL_LOAD:
+        return grid
+    return TreeIndex(points)
+
+
+MAX_CELL_LOAD = 64.0
+
+
+class NearestIndexes:
+    """:func:`nearest_index` of several clouds, each built once and shared by the bounds
+    asked of it: an index serves a new bound when it is scipy's tree (which serves any) or a
+    grid whose cells are at least a quarter of the bound (a query with no point within the
+    bound then visits at most 9 cells a side; one nearer stops sooner). The query time
+    hardly depends on the cell within that range (docs/registration.md), and building a grid
+    per bound took a quarter of a 209k-point pair's time (PCL's table scene, 16 grids of
+    75k-105k points, 20-55 ms each)."""
+
+    def __init__(self):
+        self._d: dict = {}
+
+    def get(self, key, points, bound: float):
+        """The index of the cloud ``key`` for ``bound``; ``points``: a callable giving the
+        cloud's (n, 3) points, called only when an index is built."""
+        for ix in self._d.get(key, ()):
+            if isinstance(ix, TreeIndex) or ix.h >= 0.25 * float(bound):
+                return ix
+        ix = nearest_index(points(), bound)
+        self._d.setdefault(key, []).append(ix)
+        return ix
+
+
+class TreeIndex:
+    """scipy's ``cKDTree`` behind :class:`NearestGrid`'s ``query`` (``workers`` as scipy
+    takes it)."""
+
+    def __init__(self, points: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        self.tree = cKDTree(np.asarray(points, dtype=np.float64))
+
+    def query(self, x: np.ndarray, distance_upper_bound: float, workers: int = 1):
+        return self.tree.query(x, distance_upper_bound=distance_upper_bound, workers=workers)
+
+
 class NearestGrid:
     """The nearest of ``points`` within a distance bound, as scipy's
     ``cKDTree(points).query(queries, distance_upper_bound=bound)`` answers it (the distance

@@ -58,7 +58,7 @@ import numpy as np
 
 from surfcli import cores
 from surfcli.cores import open3d_one_thread
-from surfcli.geometry.knn_grid import NearestGrid
+from surfcli.geometry.knn_grid import NearestIndexes
 from surfcli.geometry.transforms import rotation_angle
 from surfcli.registration.features import PreparedCloud
 from surfcli.registration.validity import (Check, ValidityConfig, centre_and_radius,
@@ -235,7 +235,7 @@ class _Trees:
     def __init__(self):
         self._d: dict[int, tuple] = {}
         self._trees: dict[int, Any] = {}
-        self._grids: dict[tuple[int, float], NearestGrid] = {}
+        self._grids = NearestIndexes()
 
     def get(self, pcd) -> tuple[np.ndarray, np.ndarray | None]:
         """The cloud's points and normals (None without normals)."""
@@ -254,15 +254,14 @@ class _Trees:
             self._trees[k] = cKDTree(self.get(pcd)[0])
         return self._trees[k]
 
-    def nearest(self, pcd, bound: float) -> NearestGrid:
-        """The cloud's grid for nearest-point queries within ``bound``: cells of half the
-        bound (the time of a query hardly depends on the cell: 12.6-14.4 ms for 75k queries
-        of a 75k-point polish cloud within 1 mm with cells of 0.9-2.7 mm, 37 ms with
-        ``cKDTree``; 7-9 ms against 16-22 ms on its 36k-point voxel cloud at 1-10 mm)."""
-        k = (id(pcd), float(bound))
-        if k not in self._grids:
-            self._grids[k] = NearestGrid(self.get(pcd)[0], 0.5 * float(bound))
-        return self._grids[k]
+    def nearest(self, pcd, bound: float):
+        """The cloud's index for nearest-point queries within ``bound``
+        (``knn_grid.NearestIndexes``: a grid with cells of half the first bound asked, shared
+        by the bounds it serves). The time of a query hardly depends on the cell: 12.6-14.4 ms
+        for 75k queries of a 75k-point polish cloud within 1 mm with cells of 0.9-2.7 mm,
+        37 ms with ``cKDTree``; 7-9 ms against 16-22 ms on its 36k-point voxel cloud at
+        1-10 mm."""
+        return self._grids.get(id(pcd), lambda: self.get(pcd)[0], bound)
 
 
 def _euler_pose(x: np.ndarray) -> np.ndarray:
@@ -417,20 +416,18 @@ def _own_noise(p: PreparedCloud) -> float:
     return cache["_own_noise"]
 
 
-def _grid(p: PreparedCloud, bound: float, which: str = "subject") -> NearestGrid:
-    """A grid of the fine cloud or its subject (as ``_tree``) for nearest-point queries
-    within ``bound`` (``_Trees.nearest``), built once per prepared cloud and bound."""
-    cache = p.__dict__.setdefault("_grids", {})
+def _grid(p: PreparedCloud, bound: float, which: str = "subject"):
+    """An index of the fine cloud or its subject (as ``_tree``) for nearest-point queries
+    within ``bound`` (``_Trees.nearest``), built once per prepared cloud and shared by the
+    bounds it serves."""
+    cache = p.__dict__.setdefault("_grids", NearestIndexes())
     if which == "subject" and p.subject is None:
         which = "fine"
-    k = (which, float(bound))
-    if k not in cache:
-        cache[k] = NearestGrid(np.asarray((p.fine if which == "fine" else p.subject).points),
-                               0.5 * float(bound))
-    return cache[k]
+    return cache.get(which, lambda: np.asarray((p.fine if which == "fine" else
+                                                 p.subject).points), bound)
 
 
-def _matched(points: np.ndarray, grid: NearestGrid, T: np.ndarray, distance: float):
+def _matched(points: np.ndarray, grid, T: np.ndarray, distance: float):
     """Share of ``points`` (after ``T``) with a grid point within ``distance``, the RMSE of
     those distances and their count: Open3D's ``evaluate_registration`` (fitness,
     inlier_rmse, correspondences) on a grid built once."""

@@ -63,6 +63,26 @@ def _dense_grid(ext: np.ndarray, h: float, n: int) -> tuple[float, np.ndarray]:
     return h, (np.floor(ext / h) + 1).astype(np.int64)
 
 
+@njit(**_JIT)
+def _outside(x, y, z, c0, c1, c2, r, lo, h, d0, d1, d2):
+    """Distance from the query (x, y, z) in cell (c0, c1, c2) to the outside of the cube of
+    cells within ``r`` of it, over the faces that have cells beyond them (inf: none)."""
+    g = np.inf
+    if c0 - r > 0:
+        g = min(g, x - (lo[0] + (c0 - r) * h))
+    if c0 + r < d0 - 1:
+        g = min(g, lo[0] + (c0 + r + 1) * h - x)
+    if c1 - r > 0:
+        g = min(g, y - (lo[1] + (c1 - r) * h))
+    if c1 + r < d1 - 1:
+        g = min(g, lo[1] + (c1 + r + 1) * h - y)
+    if c2 - r > 0:
+        g = min(g, z - (lo[2] + (c2 - r) * h))
+    if c2 + r < d2 - 1:
+        g = min(g, lo[2] + (c2 + r + 1) * h - z)
+    return g
+
+
 @njit(**_JIT, aot="f8[:, ::1](f8[:, ::1], f8[:, ::1], i8, f8[::1], f8, i8[::1])")
 def _knn(pts, qs, k, lo, h, dims):
     n = pts.shape[0]
@@ -146,21 +166,7 @@ def _knn(pts, qs, k, lo, h, dims):
             if r >= rmax:
                 break
             if m == k:
-                # distance from the query to the outside of the cube of cells visited
-                g = np.inf
-                if c0 - r > 0:
-                    g = min(g, x - (lo[0] + (c0 - r) * h))
-                if c0 + r < d0 - 1:
-                    g = min(g, lo[0] + (c0 + r + 1) * h - x)
-                if c1 - r > 0:
-                    g = min(g, y - (lo[1] + (c1 - r) * h))
-                if c1 + r < d1 - 1:
-                    g = min(g, lo[1] + (c1 + r + 1) * h - y)
-                if c2 - r > 0:
-                    g = min(g, z - (lo[2] + (c2 - r) * h))
-                if c2 + r < d2 - 1:
-                    g = min(g, lo[2] + (c2 + r + 1) * h - z)
-                g -= eps
+                g = _outside(x, y, z, c0, c1, c2, r, lo, h, d0, d1, d2) - eps
                 if g == np.inf or (g > 0 and best[k - 1] < g * g * (1.0 - 1e-12)):
                     break
             r += 1
@@ -354,21 +360,7 @@ def _nearest(sp, order, start, lo, h, dims, qs, ub2, dist, idx):
                                 bj = order[j]
             if r >= rmax:
                 break
-            # distance from the query to the outside of the cube of cells visited
-            g = np.inf
-            if c0 - r > 0:
-                g = min(g, x - (lo[0] + (c0 - r) * h))
-            if c0 + r < d0 - 1:
-                g = min(g, lo[0] + (c0 + r + 1) * h - x)
-            if c1 - r > 0:
-                g = min(g, y - (lo[1] + (c1 - r) * h))
-            if c1 + r < d1 - 1:
-                g = min(g, lo[1] + (c1 + r + 1) * h - y)
-            if c2 - r > 0:
-                g = min(g, z - (lo[2] + (c2 - r) * h))
-            if c2 + r < d2 - 1:
-                g = min(g, lo[2] + (c2 + r + 1) * h - z)
-            g -= eps
+            g = _outside(x, y, z, c0, c1, c2, r, lo, h, d0, d1, d2) - eps
             if g == np.inf or (g > 0 and best < g * g * (1.0 - 1e-12)):
                 break
             r += 1

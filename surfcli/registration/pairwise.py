@@ -286,11 +286,12 @@ def _icp(source, target, distance: float, init: np.ndarray, iterations: int,
     rule, so the same poses: tests/test_registration_validity.py). When the states start to
     repeat (``_cycle``) the state the last step would land on is returned without the steps:
     on a wound-pressure PhoXi M capture 5 of 90 calls cycled on 160k points to the 100-step
-    limit, half of the alignment's time. The target's tree comes
-    from ``trees``, built once per pair; a query of every source point with scipy's
-    ``cKDTree`` took 13 ms where one Open3D iteration took 69 ms (12k-point milk-carton pair,
-    10 mm gate, loaded 2-core machine); the whole pair against Open3D's ICP is timed in
-    bench/bench_registration_suite.py."""
+    limit, half of the alignment's time. The target's index for the search comes from
+    ``trees``, built once per pair (``_Trees.nearest``: a grid, cKDTree's distances bit for
+    bit); a query of every source point with scipy's ``cKDTree`` took 13 ms where one Open3D
+    iteration took 69 ms (12k-point milk-carton pair, 10 mm gate, loaded 2-core machine), the
+    grid 0.4-0.7 of the tree's time (bench/bench_icp.py); the whole pair against Open3D's
+    ICP is timed in bench/bench_registration_suite.py."""
     trees = trees or _Trees()
     P0 = trees.get(source)[0]
     Q, N = trees.get(target)

@@ -6,7 +6,7 @@
    ``pairwise._icp`` recognises the cycle and returns the state its last step would land on.
    The "without" side patches ``pairwise._cycle`` to find no cycle.
 2. *The grid search.* The correspondences (the nearest target point within the gate) come
-   from ``knn_grid.nearest_index``, a grid of the target built once per gate; the "cKDTree"
+   from ``knn_grid.nearest_index``, a grid of each target cloud built once; the "cKDTree"
    side replaces it with scipy's ``cKDTree`` queried as before (``workers=-1``), for the
    ICP steps and for the pair's scores and residuals.
 
@@ -73,8 +73,6 @@ def _run(what, pressure, pair, variant: str) -> dict:
         pw._cycle = lambda *a: 0
     elif variant == "cKDTree":
         kg.nearest_index = _kdtree
-        for p in (pair if what == "pair" else []):
-            p.__dict__.pop("_grids", None)
     try:
         t = time.perf_counter()
         if what == "align":
@@ -85,7 +83,7 @@ def _run(what, pressure, pair, variant: str) -> dict:
         wall = time.perf_counter() - t
     finally:
         (pw._cycle, kg.nearest_index), pw._icp = saved, icp
-        for p in (pair if what == "pair" else []):
+        for p in (pair if what == "pair" else []):  # no run starts with another's indexes
             p.__dict__.pop("_grids", None)
     return {"wall": wall, "T": T, "runs": len(steps), "at_limit": sum(steps)}
 

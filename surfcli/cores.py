@@ -1,11 +1,12 @@
 """How many threads surfcli's own parallel loops and Embree casts may use in this process.
 
 ``SURFCLI_THREADS`` (an integer >= 1) caps them; unset, each loop uses its own default (two
-for the compiled kNN and covariance loops, every core for Embree). ``surfcli batch`` sets it
-in its Dask workers to ``--threads-per-worker``, as it sets the BLAS, OpenMP and numba
-pools' variables (``jobs/threads.py``), so N workers on N cores do not oversubscribe them:
-two quick RUS scans on two workers each ran Embree's casts on two threads, four threads on
-two cores (docs/batch.md).
+for the compiled kNN, nearest-point and covariance loops, every core for Embree and scipy's
+``cKDTree`` queries). ``surfcli batch`` sets it in its Dask workers to
+``--threads-per-worker``, as it sets the BLAS, OpenMP and numba pools' variables
+(``jobs/threads.py``), so N workers on N cores do not oversubscribe them: two quick RUS scans
+on two workers each ran Embree's casts on two threads, four threads on two cores
+(docs/batch.md).
 """
 
 from __future__ import annotations

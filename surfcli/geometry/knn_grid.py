@@ -64,6 +64,27 @@ def _dense_grid(ext: np.ndarray, h: float, n: int) -> tuple[float, np.ndarray]:
 
 
 @njit(**_JIT)
+def _face_eps(lo, h, d0, d1, d2):
+    """A bound on the rounding of a coordinate's cell near a cell face, with a wide margin."""
+    return 1e-12 * (max(abs(lo[0]), max(abs(lo[1]), abs(lo[2]))) + max(d0, max(d1, d2)) * h
+                    + h) + 1e-9 * h
+
+
+@njit(**_JIT)
+def _query_cells(qs, lo, h, dims):
+    """Each query's cell (clipped to the grid) and the queries in the order of their cells
+    (ascending within one): neighbouring queries visit the same cells."""
+    nq = qs.shape[0]
+    qc = np.empty((nq, 3), np.int64)
+    qkey = np.empty(nq, np.int64)
+    for q in range(nq):
+        for a in range(3):
+            qc[q, a] = min(max(np.int64((qs[q, a] - lo[a]) / h), 0), dims[a] - 1)
+        qkey[q] = (qc[q, 0] * dims[1] + qc[q, 1]) * dims[2] + qc[q, 2]
+    return qc, bucket_order(qkey, dims[0] * dims[1] * dims[2])[1]
+
+
+@njit(**_JIT)
 def _outside(x, y, z, c0, c1, c2, r, lo, h, d0, d1, d2):
     """Distance from the query (x, y, z) in cell (c0, c1, c2) to the outside of the cube of
     cells within ``r`` of it, over the faces that have cells beyond them (inf: none)."""
@@ -113,22 +134,8 @@ def _knn(pts, qs, k, lo, h, dims):
     rmax = max(d0, max(d1, d2))
     # a point's cell may be off by one where it lies within rounding of a cell face: the
     # stopping bound is lowered by far more than that error
-    eps = 1e-12 * (max(abs(lo[0]), max(abs(lo[1]), abs(lo[2]))) + max(d0, max(d1, d2)) * h
-                   + h) + 1e-9 * h
-    # queries in the order of their cells: neighbouring queries share the cells they visit
-    qc = np.empty((nq, 3), np.int64)
-    qstart = np.zeros(ncell + 1, np.int64)
-    for q in range(nq):
-        for a in range(3):
-            qc[q, a] = min(max(np.int64((qs[q, a] - lo[a]) / h), 0), dims[a] - 1)
-        qstart[(qc[q, 0] * d1 + qc[q, 1]) * d2 + qc[q, 2] + 1] += 1
-    for c in range(ncell):
-        qstart[c + 1] += qstart[c]
-    qorder = np.empty(nq, np.int64)
-    for q in range(nq):
-        cc = (qc[q, 0] * d1 + qc[q, 1]) * d2 + qc[q, 2]
-        qorder[qstart[cc]] = q
-        qstart[cc] += 1
+    eps = _face_eps(lo, h, d0, d1, d2)
+    qc, qorder = _query_cells(qs, lo, h, dims)
     for qi in range(nq):
         q = qorder[qi]
         x, y, z = qs[q, 0], qs[q, 1], qs[q, 2]
@@ -173,7 +180,6 @@ def _knn(pts, qs, k, lo, h, dims):
         for t in range(k):
             out[q, t] = np.sqrt(best[t])
     return out
-
 
 
 def nearest_index(points: np.ndarray, bound: float):
@@ -302,24 +308,12 @@ class NearestGrid:
                   "f8[::1], i8[::1])")
 def _nearest(sp, order, start, lo, h, dims, qs, ub2, dist, idx):
     d0, d1, d2 = dims[0], dims[1], dims[2]
-    ncell = d0 * d1 * d2
     rmax = max(d0, max(d1, d2))
     # a point's cell may be off by one where it lies within rounding of a cell face: every
     # bound below is lowered by far more than that error (as in _knn)
-    eps = 1e-12 * (max(abs(lo[0]), max(abs(lo[1]), abs(lo[2]))) + max(d0, max(d1, d2)) * h
-                   + h) + 1e-9 * h
-    nq = qs.shape[0]
-    # the queries in the order of their cells: neighbouring queries visit the same cells
-    qc = np.empty((nq, 3), np.int64)
-    qkey = np.empty(nq, np.int64)
-    for q in range(nq):
-        for a in range(3):
-            v = (qs[q, a] - lo[a]) / h
-            c = np.int64(v) if v > 0 else np.int64(0)
-            qc[q, a] = min(c, dims[a] - 1)
-        qkey[q] = (qc[q, 0] * d1 + qc[q, 1]) * d2 + qc[q, 2]
-    _, qorder = bucket_order(qkey, ncell)
-    for qi in range(nq):
+    eps = _face_eps(lo, h, d0, d1, d2)
+    qc, qorder = _query_cells(qs, lo, h, dims)
+    for qi in range(qs.shape[0]):
         q = qorder[qi]
         x, y, z = qs[q, 0], qs[q, 1], qs[q, 2]
         c0, c1, c2 = qc[q, 0], qc[q, 1], qc[q, 2]

@@ -473,3 +473,18 @@ def test_replay_refuses_frames_without_depth(cli, tmp_path, top_run):
             "--name", "rep")
     assert r.code == 2 and "has no valid depth (all NaN or zero)" in r.err, r
     assert not (run / "captures/rep").exists()
+
+
+def test_a_mesh_is_closed_when_every_edge_has_exactly_two_triangles():
+    import open3d as o3d
+
+    from surfcli.rig.capture import _closed
+
+    T = np.asarray(o3d.geometry.TriangleMesh.create_sphere(0.1, 20).triangles)
+    assert _closed(T) and _closed(T[:, ::-1])                   # winding does not matter
+    assert _closed(np.vstack([T, T + T.max() + 1]))             # two spheres
+    assert not _closed(T[:-1])                                  # a hole
+    assert not _closed(np.vstack([T, T[:1]]))                   # a triangle twice
+    assert not _closed(np.vstack([T, T]))                       # every edge four times
+    fan = np.array([[0, 1, 2], [0, 2, 1], [0, 1, 3], [0, 3, 1]])  # edge 0-1 four times
+    assert not _closed(fan) and not _closed(T[:3])

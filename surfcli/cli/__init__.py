@@ -75,13 +75,17 @@ def main(argv: list[str] | None = None) -> None:
     a collection runs every few of them; `localize --input`: about 7 % less CPU), and every
     object frozen on the way out (``gc.freeze``), so that the interpreter's collections at
     exit do not walk them all again (about 0.07 s of the milk cloud's `localize`; the memory
-    is returned when the process ends). Called with ``argv`` (tests, an embedding program)
-    the collector is left alone."""
+    is returned when the process ends). It also keeps freed memory in the heap for reuse
+    (``surfcli.malloc``: a quick RUS scan faults in its pages 2.6 times less often). Called
+    with ``argv`` (tests, an embedding program) the collector and malloc are left alone."""
     import gc
 
     program = argv is None
     if program:
         gc.set_threshold(10_000, *gc.get_threshold()[1:])
+        from surfcli import malloc
+
+        malloc.tune()
     try:
         _main(argv)
     finally:

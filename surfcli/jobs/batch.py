@@ -911,9 +911,13 @@ def open_client(opts: BatchOptions):
     # freed numpy temporary back to the OS and the next one faults its pages in again; a
     # quick wound scan ran 35 % slower in a worker than in one process (5.6 s vs 4.1 s a
     # row, bench/bench_batch.py), and as fast without it.
+    # surfcli.malloc's settings too: glibc reads them when the process starts (the
+    # ThreadCap plugin sets them with mallopt on workers this batch did not start)
+    from surfcli import malloc
+
     pre = {**{k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ",
                                                  {}).items() if k != "MALLOC_TRIM_THRESHOLD_"},
-           **{k: v for k, v in env.items() if k in THREAD_VARS}}
+           **{k: v for k, v in env.items() if k in THREAD_VARS}, **malloc.env()}
     # a worker's death is a KilledWorker at once; run_batch resubmits it up to --retries
     # times, so "retries" means the same on a local cluster as on any scheduler
     # worker-saturation 1: a worker holds only the row it runs, so a free worker never

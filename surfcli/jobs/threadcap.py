@@ -18,7 +18,9 @@ class ThreadCap(WorkerPlugin):
     ``thread_env`` for those loaded later, and caps Open3D's oneTBB pool
     (``cores.cap_open3d``): on workers the batch did not start (``--scheduler``) the
     environment variables came too late for BLAS or OpenMP pools that already exist, so
-    both are needed. N workers then use N x ``threads`` cores."""
+    both are needed. N workers then use N x ``threads`` cores. It also applies
+    ``surfcli.malloc``'s settings (freed memory kept for reuse), as ``surfcli`` does in its
+    own process."""
 
     name = "surfcli-thread-cap"
 
@@ -28,6 +30,9 @@ class ThreadCap(WorkerPlugin):
         self._open3d: int | None = None
 
     def setup(self, worker=None) -> None:
+        from surfcli import malloc
+
+        malloc.tune()  # a worker this batch started has it from its environment already
         os.environ.update(thread_env(self.threads))
         from threadpoolctl import threadpool_limits
 

@@ -112,9 +112,12 @@ def _closed(triangles: np.ndarray) -> bool:
     t = np.asarray(triangles, np.int64)
     if len(t) < 4:
         return False
-    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
-    return bool(np.all(counts == 2))
+    a = np.concatenate([t[:, 0], t[:, 1], t[:, 2]])
+    b = np.concatenate([t[:, 1], t[:, 2], t[:, 0]])
+    # each undirected edge as one integer (np.unique over rows sorts a void view: 10x slower)
+    key = np.sort(np.minimum(a, b) * (int(t.max()) + 1) + np.maximum(a, b))
+    # every key exactly twice: equal in pairs, and each pair unlike the next
+    return bool(np.array_equal(key[0::2], key[1::2]) and np.all(key[2::2] != key[1:-1:2]))
 
 
 def _occupancy(mesh, points: np.ndarray) -> np.ndarray:

@@ -279,3 +279,27 @@ def test_resume_with_its_scene_gone_exits_2_and_keeps_the_run(tmp_path):
     p = run_cli("scan", run.root, "--resume")
     assert p.returncode == 2 and "scene" in p.stderr and "Traceback" not in p.stderr
     assert {p: p.read_bytes() for p in run.root.rglob("*") if p.is_file()} == before
+
+
+def test_without_a_report_no_stage_draws_a_picture(tmp_path):
+    """The stages' figures are for the report: a scan without one (a batch row,
+    ``--no-report``) draws none, and every stage that can draw is told so."""
+    import dataclasses
+
+    from surfcli.jobs.plans import ScanOptions, build_steps
+    from surfcli.stages import stage_module
+
+    for job in ("rus", "wound"):
+        for report in (True, False):
+            steps = build_steps(ScanOptions(job=job, phantom=None, report=report))
+            for s in steps:
+                cfg = stage_module(s.stage).Config
+                names = {f.name for f in dataclasses.fields(cfg)}
+                key = "preview" if s.stage == "phantom" else "figure"
+                if key in names:
+                    assert s.config.get(key, True) is report, (job, s.name)
+    p = run_cli("scan", tmp_path / "w", "--job", "wound", "--quick", "--no-report",
+                "--max-views", "1", "--seed", "1")
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "w" / "eval" / "wound.json").is_file()
+    assert not list((tmp_path / "w").rglob("*.png"))

@@ -104,9 +104,13 @@ def build_steps(opts: ScanOptions) -> list[Step]:
     # and nothing is evaluated against ground truth
     scene = None if hw else S
     phantom = opts.phantom or DEFAULT_PHANTOM[opts.job]
+    # the stages' pictures are for the report: without one (a batch row, --no-report) none
+    # is drawn (3 s of matplotlib in a 30 s quick RUS scan)
+    fig = {} if opts.report else {"figure": False}
     steps: list[Step] = []
     if not opts.scene and not hw:
-        steps.append(Step("phantom", "phantom", {"kind": phantom, "seed": seed, "out": S},
+        steps.append(Step("phantom", "phantom", {"kind": phantom, "seed": seed, "out": S,
+                                                 "preview": opts.report},
                           title=f"phantom {phantom}", outputs_glob=f"{layout.SCENE}/**/*"))
     capture = {"rig": opts.rig, "seed": seed, "execute": opts.execute}
     if opts.job == "rus":
@@ -115,7 +119,7 @@ def build_steps(opts: ScanOptions) -> list[Step]:
             Step("top", "capture", {"scene": scene, "pose": TOP_POSE, "name": "top",
                                     "overwrite": True, "rig_file": opts.rig_file, "capture": capture},
                  title="top frame"),
-            Step("localize", "localize", {"capture": "top", "localize": {"seed": seed}},
+            Step("localize", "localize", {"capture": "top", "localize": {"seed": seed}, **fig},
                  title="localize the legs"),
         ]
         free = opts.robot == "free"
@@ -137,7 +141,7 @@ def build_steps(opts: ScanOptions) -> list[Step]:
                              "cem": {"n_epochs": cem["epochs"], "n_agents": cem["agents"],
                                      "n_best": cem["best"]},
                              # the gain check's re-sweeps (rus/gain.py); quick: none
-                             **({"gain": GAIN_QUICK} if opts.quick else {})}},
+                             **({"gain": GAIN_QUICK} if opts.quick else {})}, **fig},
                  title=f"optimise the sweep (CEM {cem['epochs']}x{cem['agents']})"),
             Step("sweep", "capture", {
                 "scene": scene, "trajectory": f"{RUN}/{layout.OPTIMIZE_BEST}", "name": "final",
@@ -148,12 +152,12 @@ def build_steps(opts: ScanOptions) -> list[Step]:
             Step("register", "register", {"capture": "final", "method": "stitch",
                                           "align": {"pairwise": {"seed": seed}}},
                  title="composite"),
-            Step("score", "score", {"capture": "final", "score": {"seed": seed}},
+            Step("score", "score", {"capture": "final", "score": {"seed": seed}, **fig},
                  title="evaluation score"),
         ]
         if not hw:
             steps.append(Step("eval", "eval", {"scene": S, "capture": "final",
-                                               "eval": {"seed": seed}},
+                                               "eval": {"seed": seed}, **fig},
                               title="accuracy (ground truth)"))
         steps.append(Step("usplan", "usplan", {"scene": scene, "rig": opts.rig, **_rig(opts),
                                                "placement": None if (hw or free) else
@@ -162,17 +166,17 @@ def build_steps(opts: ScanOptions) -> list[Step]:
                                                # (a free mount's: the default UR3e)
                                                "usplan": {"side": opts.side,
                                                           **({} if free or hw else
-                                                             {"robot": opts.robot})}},
+                                                             {"robot": opts.robot})}, **fig},
                           title=f"probe plan ({opts.side} leg)"))
     else:
         views = opts.max_views or (2 if opts.quick else 8)
         steps.append(Step("nbv", "nbv", {"rig": opts.rig, "scene": scene, **_rig(opts),
-                                         "nbv": {"seed": seed, "max_views": views}},
+                                         "nbv": {"seed": seed, "max_views": views}, **fig},
                           title=f"next-best-view (<= {views} views)"))
         if not hw:
             steps.append(Step("eval", "eval", {"scene": S, "input": f"{RUN}/{layout.NBV_FINAL}",
                                                "name": "wound",
-                                               "eval": {"icp": True, "seed": seed}},
+                                               "eval": {"icp": True, "seed": seed}, **fig},
                               title="accuracy (ground truth)"))
     if opts.report:
         steps.append(Step("report", "report", {}, title="report.html"))

@@ -37,6 +37,8 @@ class Config:
     nbv: NbvConfig = field(default_factory=NbvConfig)
     """The loop's settings; its ``seed`` seeds every random process (k-means, RANSAC, the
     rig's noise)."""
+    figure: bool = True
+    """Draw each cycle's cycle.png (point classes, DPlanes, hypotheses)."""
 
 
 def run(run, config: Config) -> StageResult:
@@ -55,7 +57,6 @@ def run(run, config: Config) -> StageResult:
     from surfcli.measure.bedcheck import bed_check
     from surfcli.nbv.loop import run_nbv
     from surfcli.nbv.rigs import WOUND_BASE_XYZ, RecordingRig, wound_rig_file
-    from surfcli.report.nbv_figure import draw_cycle_figure
     from surfcli.rig.capture import CaptureConfig
     from surfcli.rig.registry import build_sim
     from surfcli.rig.sim.scene import load_scene
@@ -131,7 +132,12 @@ def run(run, config: Config) -> StageResult:
                 "via_sphere_slice": plan.via_sphere, "why": plan.why, "tried": plan.tried,
                 "sphere_candidates": plan.sphere_candidates, "counts": plan.counts,
                 "stop": plan.stop}}))
-        files.append(draw_cycle_figure(c, c.voi, path(layout.NBV_CYCLE_FIGURE)))
+        if config.figure:
+            from surfcli.report.nbv_figure import draw_cycle_figure
+
+            files.append(draw_cycle_figure(c, c.voi, path(layout.NBV_CYCLE_FIGURE)))
+        else:
+            path(layout.NBV_CYCLE_FIGURE).unlink(missing_ok=True)  # not a stale one
         console.info(f"nbv cycle {c.index}: {c.classes['frontier']} frontier, "
                      f"{c.classes['edge']} edge points, {len(c.dplanes)} DPlanes, "
                      f"{len(c.hypotheses)} hypotheses; next: "

@@ -45,6 +45,8 @@ class Config:
     rus/sweep_extent.py). With an explicit height range only subject or region."""
     region: RegionConfig = field(default_factory=RegionConfig)
     """The clinical region (side, fold, margins, segment overlap)."""
+    figure: bool = True
+    """Draw optimize/optimize.png (score per epoch) and reconstructions.png."""
 
 
 def run(run, config: Config) -> StageResult:
@@ -203,9 +205,13 @@ def run(run, config: Config) -> StageResult:
                              "why": gain.message()}),
                  write_json(run.path(layout.OPTIMIZE_JSON), "optimize", 1,
                             {**summary, "sweep_extent": extent, "config": body_cfg}),
-                 write_score_curve(result, run.path(layout.OPTIMIZE_FIGURE)),
-                 write_reconstructions(result, run.path(layout.OPTIMIZE_RECONSTRUCTIONS)),
                  run.write_config("optimize", body_cfg)]
+        for name, draw in ((layout.OPTIMIZE_FIGURE, write_score_curve),
+                           (layout.OPTIMIZE_RECONSTRUCTIONS, write_reconstructions)):
+            if config.figure:
+                files.insert(-1, draw(result, run.path(name)))
+            else:
+                run.path(name).unlink(missing_ok=True)  # not a stale one
         for f in files:
             rec.output(f)
         rec.results.update({"best_score": result.best["score"], "sweeps": result.sweeps,

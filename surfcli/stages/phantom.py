@@ -31,6 +31,8 @@ class Config:
     params: dict[str, Any] = field(default_factory=dict)
     """Shape parameters in the generator's names (metres; docs/phantoms.md); one the kind
     does not take is refused, naming the ones it takes."""
+    preview: bool = True
+    """Draw a phantom's preview.png (a ray-cast picture of the scene)."""
 
 
 def run(run, config: Config) -> StageResult:
@@ -64,9 +66,10 @@ def run(run, config: Config) -> StageResult:
 
     console.info(f"building phantom {config.kind} (seed {config.seed})")
     scene = make_phantom(config.kind, config.seed, **config.params)
-    folder = write_phantom(scene, out)
+    folder = write_phantom(scene, out, preview=config.preview)
     summary = scene_summary(scene) | {"path": str(folder),
-                                      "preview": str(folder / "preview.png")}
+                                      "preview": str(folder / "preview.png")
+                                      if config.preview else None}
     return StageResult(
         "phantom", folder, summary, f"phantom {config.kind} -> {folder}",
         [(m["name"], f"{m['role']}, {m['vertices']} vertices, {m['triangles']} triangles")

@@ -101,14 +101,19 @@ def make_phantom(kind: str, seed: int = 0, **params: Any) -> Scene:
     return PHANTOMS[kind](seed, **params)
 
 
-def write_phantom(scene: Scene, folder: str | Path) -> Path:
-    """Write ``scene`` with ``save_scene`` (atomic per file) plus ``preview.png``."""
-    from surfcli.rig.sim.phantoms.preview import write_preview
+def write_phantom(scene: Scene, folder: str | Path, preview: bool = True) -> Path:
+    """Write ``scene`` with ``save_scene`` (atomic per file) plus, with ``preview``,
+    ``preview.png`` (without it a stale one is removed)."""
     from surfcli.rig.sim.scene import save_scene
 
-    folder = save_scene(scene, folder)
-    write_preview(scene, Path(folder) / "preview.png")
-    return Path(folder)
+    folder = Path(save_scene(scene, folder))
+    if preview:
+        from surfcli.rig.sim.phantoms.preview import write_preview
+
+        write_preview(scene, folder / "preview.png")
+    else:
+        (folder / "preview.png").unlink(missing_ok=True)
+    return folder
 
 
 __all__ = ["PHANTOMS", "make_phantom", "phantom_params", "write_phantom"]

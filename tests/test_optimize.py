@@ -490,6 +490,35 @@ def test_eager_fusion_equals_the_buffered_reduction_on_every_path():
         VoxelFusion(0.002, eager=True).add(np.array([[1e12, 0.0, 0.0]]))
 
 
+def test_eager_fusion_needs_no_cleared_grid(monkeypatch):
+    """The working grid is ``np.empty``: an entry counts only when it names a voxel of this
+    batch with the cell's coordinates. Grids full of small voxel numbers (the worst
+    garbage: most name a real voxel of another cell) give the buffered reduction's
+    composite bit for bit, over one and over many reductions."""
+    import types
+
+    from surfcli.registration import composite
+
+    rng = np.random.default_rng(8)
+    batches = [(rng.normal(0.0, 0.01, (int(n), 3)) + 0.002 * i,
+                rng.integers(0, 256, (int(n), 3), dtype=np.uint8))
+               for i, n in enumerate(rng.integers(1, 3000, 25))]
+    clean = _fusion_pair(batches, buffer_points=6_000)
+
+    def garbage(shape, dtype=float):
+        a = np.empty(shape, dtype)
+        a[...] = rng.integers(-2, 60, a.shape)
+        return a
+
+    fake = types.SimpleNamespace(**{k: getattr(np, k) for k in dir(np) if k[:2] != "__"})
+    fake.empty = garbage
+    monkeypatch.setattr(composite, "np", fake)
+    for buffer_points in (1_000_000, 6_000):
+        a, b, f = _fusion_pair(batches, buffer_points=buffer_points)
+        assert _same_cloud(a, b) and f._acc and not f._sorted
+    assert _same_cloud(b, clean[1])
+
+
 # -- the replay optimiser -------------------------------------------------------------------
 
 def _replay_run(replay: bool, seed: int = 0):

@@ -202,7 +202,6 @@ class VoxelFusion:
         self._wlo = np.zeros(3, np.int64)
         self._wdims = np.zeros(3, np.int64)
         self._wn = 0                                  # batch voxels
-        self._wused = 0                               # voxels of the last batch, not cleared
         self._wijk = np.zeros((0, 3), np.int64)
         self._wsum = np.zeros((0, 3), np.float64)
         self._wcsum = np.zeros((0, 3), np.float64)
@@ -315,10 +314,6 @@ class VoxelFusion:
             self._stop_accumulating()  # the packed R+G sum is exact for uint8 only: buffer
         if not self._acc:
             return
-        if self._wused:
-            fj.reset(self._wgrid, self._wijk, self._wsum, self._wcsum, self._wcount,
-                     self._wused, self._wlo, self._wdims)
-            self._wused = 0
         if not self._fit_work(lo, hi):
             self._stop_accumulating()
             return
@@ -345,7 +340,8 @@ class VoxelFusion:
         if fit is None:
             return False
         self._wlo, self._wdims = fit
-        self._wgrid = np.full(int(np.prod(self._wdims)), -1, np.int32)
+        # uninitialised: fj.accumulate checks an entry against the voxel it names
+        self._wgrid = np.empty(int(np.prod(self._wdims)), np.int32)
         if self._wn:
             self._wgrid[_cells(self._wijk[:self._wn], self._wlo, self._wdims)] = \
                 np.arange(self._wn, dtype=np.int32)
@@ -353,7 +349,7 @@ class VoxelFusion:
 
     def _stop_accumulating(self) -> None:
         """Reduce from buffered samples from now on (a scene too wide for the grids)."""
-        self._acc, self._wgrid, self._wn, self._wused = False, None, 0, 0
+        self._acc, self._wgrid, self._wn = False, None, 0
         self._wijk = self._wsum = self._wcsum = np.zeros((0, 3))
         self._wcount = self._wlast = np.zeros(0, np.int64)
 
@@ -377,7 +373,7 @@ class VoxelFusion:
         self._m = m1
         fj.add_to_slots(slot, wn, self._wsum, self._wcsum, self._wcount, self._sum,
                         self._csum, self._count)
-        self._wn, self._wused = 0, wn      # cleared when the next batch starts
+        self._wn = 0      # the next batch's voxels start again from 0 (nothing to clear)
 
     # -- the reduction -------------------------------------------------------------------
 

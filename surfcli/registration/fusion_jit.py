@@ -57,21 +57,31 @@ def voxel_coords(points, inv, offset):
 def accumulate(ijk, pts, cols, has_color, grid, lo, dims, n_vox, vijk, vsum, vcsum, vcount,
                vlast, base):
     """Add one frame's samples to the batch's voxels: ``grid`` (flat, over ``lo`` and
-    ``dims``) maps a cell to its voxel number (-1: none yet; new voxels are numbered from
-    ``n_vox`` on in the order met). Per voxel: ``vijk`` coordinates, ``vsum`` (m, 3) position
-    sums, ``vcsum`` (m, 3) colour sums, ``vcount`` samples, ``vlast`` the batch position of
-    its last sample (``base + i``). Returns the new number of voxels."""
+    ``dims``) maps a cell to its voxel number (new voxels are numbered from ``n_vox`` on in
+    the order met). Per voxel: ``vijk`` coordinates, ``vsum`` (m, 3) position sums,
+    ``vcsum`` (m, 3) colour sums, ``vcount`` samples, ``vlast`` the batch position of its
+    last sample (``base + i``). Returns the new number of voxels.
+
+    ``grid`` need not be initialised: a cell's entry counts only when it names a voxel of
+    this batch (``0 <= v < n_vox``) whose coordinates are the cell's (Briggs and Torczon's
+    sparse set), so a new or regrown grid is ``np.empty`` (no pass over its tens of
+    millions of cells) and a new batch clears nothing. A new voxel's sums start at zero."""
     d1 = dims[1]
     d2 = dims[2]
     for i in range(ijk.shape[0]):
         c = ((ijk[i, 0] - lo[0]) * d1 + (ijk[i, 1] - lo[1])) * d2 + (ijk[i, 2] - lo[2])
         v = grid[c]
-        if v < 0:
+        if v < 0 or v >= n_vox or vijk[v, 0] != ijk[i, 0] or vijk[v, 1] != ijk[i, 1] \
+                or vijk[v, 2] != ijk[i, 2]:
             v = n_vox
             grid[c] = v
             vijk[v, 0] = ijk[i, 0]
             vijk[v, 1] = ijk[i, 1]
             vijk[v, 2] = ijk[i, 2]
+            vcount[v] = 0
+            for k in range(3):
+                vsum[v, k] = 0.0
+                vcsum[v, k] = 0.0
             n_vox += 1
         vcount[v] += 1
         vsum[v, 0] += pts[i, 0]
@@ -113,17 +123,3 @@ def add_to_slots(slot, n_vox, vsum, vcsum, vcount, ssum, csum, count):
         for k in range(3):
             ssum[k, s] += vsum[v, k]
             csum[k, s] += vcsum[v, k]
-
-
-@njit(**_JIT)
-def reset(grid, vijk, vsum, vcsum, vcount, n_vox, lo, dims):
-    """For the next batch: ``grid`` back to -1 at the cells of the first ``n_vox`` voxels,
-    their sums and counts to 0."""
-    d1 = dims[1]
-    d2 = dims[2]
-    for v in range(n_vox):
-        grid[((vijk[v, 0] - lo[0]) * d1 + (vijk[v, 1] - lo[1])) * d2 + (vijk[v, 2] - lo[2])] = -1
-        vcount[v] = 0
-        for k in range(3):
-            vsum[v, k] = 0.0
-            vcsum[v, k] = 0.0

@@ -28,7 +28,8 @@ from surfcli.jobs.plans import ScanOptions
               type=click.Choice(["ur3e", "ur5e", "ur10e", "free"], case_sensitive=False))
 @field_option(ScanOptions, "sweep_extent", "--sweep-extent",
               type=click.Choice(["auto", "subject", "region"]))
-@click.option("--no-report", is_flag=True, help="Do not write report.html at the end.")
+@click.option("--no-report", is_flag=True,
+              help="Do not write report.html at the end (nor the stages' figures).")
 @click.option("--resume", is_flag=True,
               help="Continue an interrupted scan of RUN_DIR from its last complete step, with "
                    "the options it was started with.")

@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "surfcli"
 
 LAYERS = [
-    {"", "errors", "fields", "stdio", "console", "blas", "cores", "__main__"},
+    {"", "errors", "fields", "stdio", "console", "blas", "cores", "malloc", "__main__"},
     {"geometry"},
     {"runs"},
     {"robot"},

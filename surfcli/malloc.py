@@ -26,7 +26,6 @@ changed either.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 
 TOP_PAD_BYTES = 256 << 20
@@ -62,11 +61,11 @@ def tune() -> bool:
     if not wanted():
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc = ctypes.CDLL(None)  # the process's own symbols: libc's, with no search
         mallopt = libc.mallopt
         if not hasattr(libc, "gnu_get_libc_version"):
             return False       # mallopt's parameter numbers are glibc's
-    except (OSError, AttributeError):
+    except (OSError, AttributeError, TypeError):
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     # the threshold first: should the pad be refused, the threshold alone does no harm

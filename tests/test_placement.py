@@ -349,3 +349,24 @@ def test_rus_scan_plans_the_probe_for_the_arm_it_places(tmp_path, robot):
                                                        scene=str(tmp_path)))}
     assert "placement" not in free
     assert free["usplan"].build(tmp_path).usplan.robot == "ur3e"
+
+
+def test_plan_placements_record_times_its_checks(tmp_path, adult, monkeypatch):
+    """run.json's seconds for plan-placement include the candidates' checks (they are the
+    step's work), not only the writing: each check made to take 50 ms shows."""
+    import time
+
+    from surfcli.stages import placement
+
+    run = _localized_run(tmp_path, adult[0.15])
+    check, calls = placement.check_placement, []
+
+    def slow(*a, **k):
+        calls.append(1)
+        time.sleep(0.05)
+        return check(*a, **k)
+
+    monkeypatch.setattr(placement, "check_placement", slow)
+    placement.run(run, placement.Config(grid_m=0.1, along_m=0.3, across_m=0.0))
+    rec = [c for c in run.read_manifest()["commands"] if c["command"] == "plan-placement"][-1]
+    assert len(calls) >= 3 and rec["seconds"] >= 0.05 * len(calls)

@@ -118,24 +118,26 @@ def run(run, config: Config) -> StageResult:
         cands = [T for T in cands
                  if not in_hull_xy(np.linalg.inv(T)[None, :2, 3], hull, config.keep_out_m)[0]]
     current = np.linalg.inv(rig.base_T_scene)[:3, 3]
-    collider = rig.collider(scene) if scene is not None else None
-    rows = []
-    with console.progress("placements", len(cands)) as bar:
-        for T in cands:
-            rows.append(check_placement(rig, T, collider, ends, z_ref, lo, hi, config))
-            bar.advance()
-    for r in rows:
-        r["move_m"] = round(math.dist(r["base_xy"], current[:2]), 4)
-    ok = [r for r in rows if r["reaches"]]
-    cur = next((r for r in rows if r["move_m"] < 1e-9), None)
-    body = {"robot": rig.robot, "extent": config.extent, "what": what,
-            "start": list(map(float, ends[0])), "end": list(map(float, ends[1])),
-            "height_range_m": [lo, hi], "min_span_m": config.min_span_m,
-            "current_base_xy": current[:2].tolist(), "candidates": rows}
     from dataclasses import asdict
 
+    # the record times the checks too (they are the step's work; before, its run.json
+    # seconds covered only the writing: 0.01 s of a 1.4 s step)
     with run.record("plan-placement", asdict(config)) as rec:
         rec.input(run.path(layout.LOCALIZE_JSON))
+        collider = rig.collider(scene) if scene is not None else None
+        rows = []
+        with console.progress("placements", len(cands)) as bar:
+            for T in cands:
+                rows.append(check_placement(rig, T, collider, ends, z_ref, lo, hi, config))
+                bar.advance()
+        for r in rows:
+            r["move_m"] = round(math.dist(r["base_xy"], current[:2]), 4)
+        ok = [r for r in rows if r["reaches"]]
+        cur = next((r for r in rows if r["move_m"] < 1e-9), None)
+        body = {"robot": rig.robot, "extent": config.extent, "what": what,
+                "start": list(map(float, ends[0])), "end": list(map(float, ends[1])),
+                "height_range_m": [lo, hi], "min_span_m": config.min_span_m,
+                "current_base_xy": current[:2].tolist(), "candidates": rows}
         out = _write(run, rig, rows, ok, cur, body, what, lo, config, rec)
     return out
 

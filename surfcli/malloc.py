@@ -13,8 +13,9 @@ RUS scan took 314 k page faults.
 come from the heap, which grows by the pad at a time and keeps up to the pad free for
 reuse. The same quick scan then took 118-123 k faults and about 8 % less time in one
 process (31.0 and 30.7 s against 33.5 s; docs/batch.md "Memory"); the cost is up to
-``TOP_PAD_BYTES`` more resident memory at rest. Both settings are glibc's documented ``mallopt`` parameters,
-the ones its ``MALLOC_TOP_PAD_`` and ``MALLOC_MMAP_THRESHOLD_`` variables set.
+``TOP_PAD_BYTES`` more resident memory at rest. Both settings are glibc's documented
+``mallopt`` parameters, the ones its ``MALLOC_TOP_PAD_`` and ``MALLOC_MMAP_THRESHOLD_``
+variables set.
 
 A pad alone is worse than nothing: glibc then freezes the threshold at 128 KiB, and every
 block above it that the top cannot hold is mapped afresh (a 256 MiB pad alone: 458 k faults).

@@ -114,7 +114,8 @@ def _closed(triangles: np.ndarray) -> bool:
         return False
     a = np.concatenate([t[:, 0], t[:, 1], t[:, 2]])
     b = np.concatenate([t[:, 1], t[:, 2], t[:, 0]])
-    # each undirected edge as one integer (np.unique over rows sorts a void view: 10x slower)
+    # each undirected edge as one integer (np.unique over rows sorts a void view: 36x
+    # slower on a 159k-triangle sphere)
     key = np.sort(np.minimum(a, b) * (int(t.max()) + 1) + np.maximum(a, b))
     # every key exactly twice: equal in pairs, and each pair unlike the next
     return bool(np.array_equal(key[0::2], key[1::2]) and np.all(key[2::2] != key[1:-1:2]))
